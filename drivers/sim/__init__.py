@@ -1,0 +1,1 @@
+"""The simulated rig: the plant from :mod:`pendctl.model` behind simulated sensors."""

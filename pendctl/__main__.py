@@ -1,0 +1,5 @@
+import sys
+
+from pendctl.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The command line: argparse subcommands, thin; the work is elsewhere."""

@@ -1,0 +1,164 @@
+"""Offline commands: check-config, design, simulate, plot."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from pendctl.config import GAIN_UNITS, STATE_NAMES, load_config
+from pendctl.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from pendctl.cli.main import config_args
+
+    p = sub.add_parser("check-config", help="validate a config and print a summary")
+    config_args(p)
+    p.set_defaults(func=cmd_check_config)
+
+    p = sub.add_parser("design", help="open-loop analysis and the LQR gain")
+    config_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("simulate", help="offline closed-loop simulation (simulated time)")
+    config_args(p)
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="simulated seconds (default 10)")
+    p.add_argument("--flick", action="append", default=[], metavar="T:DW",
+                   help="at T s add DW rad/s to the pendulum (repeatable)")
+    p.add_argument("--out", metavar="CSV", help="write one row per control period")
+    p.add_argument("--plot", metavar="PNG", help="plot slider and angle (needs matplotlib)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("plot", help="plot a CSV from simulate --out or record")
+    p.add_argument("csv", metavar="CSV")
+    p.add_argument("-o", "--output", required=True, metavar="PNG")
+    p.add_argument("--title", default=None)
+    p.set_defaults(func=cmd_plot)
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    lc = load_config(args.config, args.overrides)
+    c = lc.config
+    print(f"config ok: {lc.path}")
+    print(f"  plant: m1={c.plant.m1} kg m2={c.plant.m2} kg L={c.plant.L} m b={c.plant.b} N s/m "
+          f"A={c.plant.A} m^2 tau={c.plant.tau} s K={c.plant.K:g} Pa/V; friction "
+          f"{c.plant.friction.model} (Fc={c.plant.friction.coulomb} N, Fs={c.plant.friction.static} N)")
+    print(f"  controller: {c.controller.kind} at {c.controller.rate_hz:g} Hz, estimator "
+          f"{c.estimator.kind}; gain {'explicit' if c.controller.gain else 'designed'}")
+    print(f"  valve: null {c.valve.null_voltage} V in [{c.valve.min_voltage}, {c.valve.max_voltage}] V")
+    print(f"  limits: stroke +-{c.limits.stroke} m, angle +-{math.degrees(c.limits.angle):.1f} deg, "
+          f"latency {c.limits.max_latency_ms} ms")
+    backend = c.backend.kind
+    if backend == "pcl812":
+        backend += f" via {c.backend.pcl812.transport} {c.backend.pcl812.device} " \
+                   f"@0x{c.backend.pcl812.base_address:x}"
+    else:
+        backend += f" ({c.backend.sim.mode})"
+    print(f"  backend: {backend}")
+    return 0
+
+
+def _design_or_error(cfg):
+    from pendctl.design import design
+    from pendctl.design.lqr import DesignError
+
+    try:
+        return design(cfg)
+    except DesignError as exc:
+        raise UserError(f"pendctl: design failed: {exc}") from None
+
+
+def _fmt_poles(poles) -> str:
+    out = []
+    for z in sorted(np.asarray(poles, dtype=complex), key=lambda z: (z.real, z.imag)):
+        out.append(f"{z.real:.4g}{z.imag:+.4g}j" if abs(z.imag) > 1e-9 else f"{z.real:.4g}")
+    return ", ".join(out)
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    lc = load_config(args.config, args.overrides)
+    r = _design_or_error(lc.config)
+    if args.json:
+        print(json.dumps(r.to_json()))
+        return 0
+    c = r.controllable
+    print(f"open-loop poles [rad/s]: {_fmt_poles(r.poles_open)}")
+    print(f"controllable: {'yes' if c['controllable'] else 'NO'} (rank {c['rank']}/5, condition "
+          f"{c['condition']:.3g}; {c['condition_scaled']:.3g} in Bryson-scaled states)")
+    print(f"gain ({r.source}, discrete at {r.rate_hz:g} Hz), u = -K (x - x_ref):")
+    for name, unit, k in zip(STATE_NAMES, GAIN_UNITS, r.K.ravel(), strict=True):
+        print(f"  K[{name}] = {k: .6g} {unit}")
+    if r.K_continuous is not None:
+        print("continuous LQR gain: " + ", ".join(f"{k:.6g}" for k in r.K_continuous.ravel()))
+    print(f"closed-loop poles, discrete |z|max {np.abs(r.poles_closed).max():.4f}: "
+          f"{_fmt_poles(r.poles_closed)}")
+    print(f"closed-loop poles, continuous equivalent ln(z)/T [rad/s]: "
+          f"{_fmt_poles(r.poles_closed_continuous)}")
+    if not r.stable:
+        print("WARNING: the closed loop is unstable with this gain", file=sys.stderr)
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pendctl.simulate import parse_flick, simulate
+    from pendctl.telemetry import write_csv
+
+    lc = load_config(args.config, args.overrides)
+    if not (args.duration > 0 and math.isfinite(args.duration)):
+        raise UserError(f"pendctl: --duration: got {args.duration}, expected a positive number of seconds")
+    flicks = [parse_flick(f) for f in args.flick]
+    _design_or_error(lc.config)
+    result = simulate(lc.config, args.duration, flicks)
+    if args.out:
+        _writable(args.out, "--out")
+        write_csv(args.out, result.rows)
+    if args.plot:
+        from pendctl.plotting import plot_run
+
+        _writable(args.plot, "--plot")
+        plot_run({n: result.column(n) for n in ("t_s", "slider_m", "angle_rad", "valve_v")},
+                 args.plot, title=f"pendctl simulate: {lc.path.name}", flicks=flicks)
+    s = result.summary()
+    if args.json:
+        print(json.dumps(s))
+    else:
+        settle = "never" if s["settle_s"] is None else f"{s['settle_s']:.2f} s"
+        print(f"simulated {s['duration_s']:.2f} s at {lc.config.controller.rate_hz:g} Hz "
+              f"({s['realtime_factor']:.0f}x real time): max |angle| {s['max_angle_deg']:.2f} deg, "
+              f"max |slider| {s['max_slider_m'] * 1e3:.1f} mm, calm after {settle}, "
+              f"{'FELL' if s['fell'] else 'held'}"
+              + (f" (trip: {s['trip']['reason']} at {s['trip']['t_s']:.2f} s)" if s["trip"] else ""))
+    return 0
+
+
+def _writable(path: str, flag: str) -> None:
+    import os
+
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise UserError(f"pendctl: {flag} {path}: no such folder {folder}")
+    if os.path.isdir(path):
+        raise UserError(f"pendctl: {flag} {path}: is a directory, expected a file name")
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from pendctl.plotting import plot_run
+    from pendctl.telemetry import read_csv
+
+    try:
+        data = read_csv(args.csv)
+    except FileNotFoundError:
+        raise UserError(f"pendctl: plot: {args.csv}: no such file") from None
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"pendctl: plot: {args.csv}: {exc}, expected a pendctl CSV") from None
+    _writable(args.output, "-o")
+    plot_run(data, args.output, title=args.title or args.csv)
+    print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,144 @@
+"""Full state x = [q1, q1', q2, q2', dp] from the measurements [q1, q2, dp].
+
+Two kinds: the filtered ("dirty") derivative, which needs no model, and a
+steady-state Kalman filter on the same ZOH model the LQR was designed on.
+Both are primed from a measurement before the first command, so arming is
+bumpless: no derivative kick from a zero initial state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+from pendctl.config import EstimatorConfig
+
+
+class LowPass:
+    """First-order low-pass, exact discretisation: y += (1 - a) (x - y)."""
+
+    __slots__ = ("a", "y")
+
+    def __init__(self, cutoff_hz: float | None, period: float):
+        self.a = 0.0 if cutoff_hz is None else math.exp(-2.0 * math.pi * cutoff_hz * period)
+        self.y = 0.0
+
+    def prime(self, x: float) -> None:
+        self.y = x
+
+    def update(self, x: float) -> float:
+        self.y += (1.0 - self.a) * (x - self.y)
+        return self.y
+
+
+class FilteredDerivative:
+    """v = s / (s/wc + 1) x, discretised exactly for a ZOH'd difference."""
+
+    __slots__ = ("_a", "_inv_t", "v", "x")
+
+    def __init__(self, cutoff_hz: float, period: float):
+        self._a = math.exp(-2.0 * math.pi * cutoff_hz * period)
+        self._inv_t = 1.0 / period
+        self.x = 0.0
+        self.v = 0.0
+
+    def prime(self, x: float) -> None:
+        self.x, self.v = x, 0.0
+
+    def update(self, x: float) -> float:
+        self.v = self._a * self.v + (1.0 - self._a) * (x - self.x) * self._inv_t
+        self.x = x
+        return self.v
+
+
+class DerivativeEstimator:
+    """q1', q2' by filtered derivatives; dp measured; optional measurement low-pass."""
+
+    __slots__ = ("_d1", "_d2", "_lp", "_lp_on", "x")
+
+    def __init__(self, cfg: EstimatorConfig, period: float):
+        self._lp_on = cfg.lowpass_hz is not None
+        self._lp = tuple(LowPass(cfg.lowpass_hz, period) for _ in range(3))
+        self._d1 = FilteredDerivative(cfg.derivative_cutoff_hz, period)
+        self._d2 = FilteredDerivative(cfg.derivative_cutoff_hz, period)
+        self.x = [0.0] * 5
+
+    def prime(self, q1: float, q2: float, dp: float) -> None:
+        for f, v in zip(self._lp, (q1, q2, dp), strict=True):
+            f.prime(v)
+        self._d1.prime(q1)
+        self._d2.prime(q2)
+        x = self.x
+        x[0], x[1], x[2], x[3], x[4] = q1, 0.0, q2, 0.0, dp
+
+    def update(self, q1: float, q2: float, dp: float, u_prev: float) -> list[float]:
+        if self._lp_on:
+            q1 = self._lp[0].update(q1)
+            q2 = self._lp[1].update(q2)
+            dp = self._lp[2].update(dp)
+        x = self.x
+        x[0] = q1
+        x[1] = self._d1.update(q1)
+        x[2] = q2
+        x[3] = self._d2.update(q2)
+        x[4] = dp
+        return x
+
+
+def kalman_gain(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, cfg: EstimatorConfig,
+                period: float, params) -> np.ndarray:
+    """Steady-state (current-estimator) gain M, x+ = x- + M (y - C x-).
+
+    Process noise enters as a force on the slider, a torque on the pendulum and
+    a disturbance on dp, each held over the period; measurement noise per channel.
+    """
+    k = cfg.kalman
+    n = Ad.shape[0]
+    # map (force, torque, dp disturbance) into state derivatives through the linear model
+    m11 = params.m1 + params.m2
+    m22 = params.m2 * params.L**2 + params.J
+    m12 = params.m2 * params.L
+    det = m11 * m22 - m12**2
+    G = np.zeros((n, 3))
+    G[1, 0], G[3, 0] = m22 / det, m12 / det  # force on the slider
+    G[1, 1], G[3, 1] = m12 / det, m11 / det  # torque on the pendulum
+    G[4, 2] = 1.0 / params.tau  # dp disturbance through the lag
+    Qc = np.diag([k.force_noise**2, k.torque_noise**2, k.pressure_noise**2])
+    Qd = G @ Qc @ G.T * period  # first-order discretisation of the process noise
+    Qd += np.eye(n) * 1e-12 * np.trace(Qd)  # keep the DARE well posed
+    Rd = np.diag([k.slider_noise**2, k.angle_noise**2, k.dp_noise**2])
+    P = scipy.linalg.solve_discrete_are(Ad.T, C.T, Qd, Rd)  # a-priori covariance
+    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rd)
+
+
+class KalmanEstimator:
+    """Predictor-corrector with a fixed gain; 5x5 products in plain floats."""
+
+    __slots__ = ("_ad", "_bd", "_m", "_pred", "x")
+
+    def __init__(self, Ad: np.ndarray, Bd: np.ndarray, M: np.ndarray):
+        self._ad = tuple(tuple(float(v) for v in row) for row in Ad)
+        self._bd = tuple(float(v) for v in Bd.ravel())
+        self._m = tuple(tuple(float(v) for v in row) for row in M)
+        self._pred = [0.0] * 5
+        self.x = [0.0] * 5
+
+    def prime(self, q1: float, q2: float, dp: float) -> None:
+        x = self.x
+        x[0], x[1], x[2], x[3], x[4] = q1, 0.0, q2, 0.0, dp
+        self._pred[:] = x
+
+    def update(self, q1: float, q2: float, dp: float, u_prev: float) -> list[float]:
+        # predict from the last corrected estimate and the command actually applied
+        x, p, ad, bd = self.x, self._pred, self._ad, self._bd
+        for i in range(5):
+            r = ad[i]
+            p[i] = r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3] * x[3] + r[4] * x[4] + bd[i] * u_prev
+        e0, e1, e2 = q1 - p[0], q2 - p[2], dp - p[4]
+        m = self._m
+        for i in range(5):
+            r = m[i]
+            x[i] = p[i] + r[0] * e0 + r[1] * e1 + r[2] * e2
+        return x

@@ -1,0 +1,108 @@
+"""Safety as small parts with one job each (LinuxCNC's estop-latch style).
+
+- :class:`FaultLatch` remembers the first trip until an explicit reset.
+- :class:`LimitCheck` says which limit a sample breaks, if any.
+- :class:`ArmingWindow` says when the pendulum has been held inside the capture
+  window long enough to hand it to the controller.
+- :class:`BadFrameCounter` tolerates a short run of bad bridge frames.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pendctl.config import LimitsConfig
+
+IDLE, RUNNING, FAULT = "IDLE", "RUNNING", "FAULT"
+
+
+class FaultLatch:
+    """First trip wins; only :meth:`reset` clears it. Never clears itself."""
+
+    __slots__ = ("count", "reason", "t", "tripped", "values")
+
+    def __init__(self) -> None:
+        self.tripped = False
+        self.reason = ""
+        self.values: dict[str, Any] = {}
+        self.t = 0.0
+        self.count = 0  # trips since start; lets a watcher notice a new one cheaply
+
+    def trip(self, reason: str, values: dict[str, Any], t: float) -> bool:
+        """Latch a trip; returns True if this call latched it (not already tripped)."""
+        if self.tripped:
+            return False
+        self.tripped, self.reason, self.values, self.t = True, reason, values, t
+        self.count += 1
+        return True
+
+    def reset(self) -> None:
+        self.tripped, self.reason, self.values = False, "", {}
+
+
+class LimitCheck:
+    """Stroke and angle limits (while running), chamber pressures (always)."""
+
+    __slots__ = ("_angle", "_pmax", "_pmin", "_ref", "_stroke")
+
+    def __init__(self, cfg: LimitsConfig, slider_reference: float = 0.0):
+        self._stroke = cfg.stroke
+        self._angle = cfg.angle
+        self._pmin, self._pmax = cfg.pressure_min, cfg.pressure_max
+        self._ref = slider_reference
+
+    def motion(self, q1: float, q2: float) -> str:
+        """'' when inside the limits, else the limit broken. The stroke is from centre."""
+        if not -self._stroke <= q1 <= self._stroke:
+            return "stroke"
+        if not -self._angle <= q2 <= self._angle:
+            return "angle"
+        return ""
+
+    def pressure(self, pa: float, pb: float) -> str:
+        if not (self._pmin <= pa <= self._pmax and self._pmin <= pb <= self._pmax):
+            return "pressure"
+        return ""
+
+
+class ArmingWindow:
+    """Counts consecutive cycles inside the capture window."""
+
+    __slots__ = ("_angle", "_need", "_ref", "_stroke", "held")
+
+    def __init__(self, cfg: LimitsConfig, period: float, slider_reference: float = 0.0):
+        self._angle, self._stroke, self._ref = cfg.arm_angle, cfg.arm_stroke, slider_reference
+        self._need = max(1, math.ceil(cfg.arm_hold_s / period - 1e-9))
+        self.held = 0
+
+    def inside(self, q1: float, q2: float) -> bool:
+        return abs(q2) < self._angle and abs(q1 - self._ref) < self._stroke
+
+    def update(self, q1: float, q2: float) -> bool:
+        """True once the window has been held for ``arm_hold_s``."""
+        self.held = self.held + 1 if self.inside(q1, q2) else 0
+        return self.held >= self._need
+
+    def clear(self) -> None:
+        self.held = 0
+
+
+class BadFrameCounter:
+    """A run of ``limit`` bad frames in a row trips; one good frame clears the run."""
+
+    __slots__ = ("limit", "run", "total")
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.run = 0
+        self.total = 0
+
+    def bad(self) -> bool:
+        """Count one; True when the run has reached the limit."""
+        self.run += 1
+        self.total += 1
+        return self.run >= self.limit
+
+    def good(self) -> None:
+        self.run = 0

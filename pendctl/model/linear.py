@@ -1,0 +1,37 @@
+"""Linearisation (A.3)/(A.4) about the upright equilibrium, derived from (A.1), (A.2), (1), (2).
+
+The paper's printed (A.3) has a stray sixth entry in its first row; this is the
+derivation instead, generalised to a pendulum inertia J about its centre of
+gravity (J = 0 gives the paper's matrix exactly).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pendctl.model.params import PlantParams
+
+
+def linearise(p: PlantParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (A, B, C) with x = [q1, q1', q2, q2', dp], u = V - null, y = [q1, q2, dp]."""
+    m11 = p.m1 + p.m2
+    m22 = p.m2 * p.L**2 + p.J
+    m12 = p.m2 * p.L  # magnitude of the coupling term -m2 L cos(q2) at q2 = 0
+    det = m11 * m22 - m12**2
+    # q1'' = (m22 (F - b q1') + m12 * m2 L g q2) / det, q2'' = (m12 (F - b q1') + m11 m2 L g q2) / det
+    grav = p.m2 * p.L * p.g
+    A = np.zeros((5, 5))
+    A[0, 1] = 1.0
+    A[1, 1] = -m22 * p.b / det
+    A[1, 2] = m12 * grav / det
+    A[1, 4] = m22 * p.A / det
+    A[2, 3] = 1.0
+    A[3, 1] = -m12 * p.b / det
+    A[3, 2] = m11 * grav / det
+    A[3, 4] = m12 * p.A / det
+    A[4, 4] = -1.0 / p.tau
+    B = np.zeros((5, 1))
+    B[4, 0] = p.K / p.tau
+    C = np.zeros((3, 5))
+    C[0, 0] = C[1, 2] = C[2, 4] = 1.0
+    return A, B, C

@@ -1,0 +1,130 @@
+"""Offline closed-loop simulation: the daemon's control path on the lock-step rig.
+
+The same :class:`~pendctl.runner.CycleRunner`, :class:`~pendctl.control.cycle.ControlCycle`
+and simulated backend the daemon uses; only the clock differs (simulated time,
+as fast as the CPU goes).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.sim.backend import SimBackend
+from pendctl.config import Config
+from pendctl.control.cycle import ControlCycle
+from pendctl.errors import UserError
+from pendctl.runner import CycleRunner
+from pendctl.telemetry import COLUMNS, STATE_CODES
+
+CALM_RAD = math.radians(0.5)
+
+
+def parse_flick(text: str) -> tuple[float, float]:
+    """``T:DW`` -> (time [s], added angular velocity [rad/s])."""
+    t, sep, dw = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        pair = float(t), float(dw)
+    except ValueError:
+        raise UserError(f"pendctl: --flick {text!r}: expected T:DW, e.g. 2.0:0.5 "
+                        "(time in s, rad/s added to the pendulum)") from None
+    if not (math.isfinite(pair[0]) and math.isfinite(pair[1])) or pair[0] < 0:
+        raise UserError(f"pendctl: --flick {text!r}: expected a time >= 0 and a finite rate")
+    return pair
+
+
+@dataclass
+class SimResult:
+    rows: np.ndarray  # one per control period, COLUMNS order, true plant state
+    flicks: list[tuple[float, float]]
+    trip: dict[str, Any] | None
+    wall_s: float
+    duration_s: float
+    limits: tuple[float, float]  # (stroke, angle) trip limits
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def column(self, name: str) -> np.ndarray:
+        return self.rows[:, COLUMNS.index(name)]
+
+    def settle_s(self, calm_rad: float = CALM_RAD) -> float | None:
+        """From the last flick (or the start) until |angle| stays below calm_rad to the end."""
+        t, a = self.column("t_s"), np.abs(self.column("angle_rad"))
+        t0 = max((tf for tf, _ in self.flicks), default=0.0)
+        after = t >= t0
+        bad = np.nonzero(after & (a >= calm_rad))[0]
+        if bad.size == 0:
+            return 0.0
+        if bad[-1] == len(t) - 1:
+            return None
+        return float(t[bad[-1] + 1] - t0)
+
+    def summary(self) -> dict[str, Any]:
+        angle = np.abs(self.column("angle_rad"))
+        slider = np.abs(self.column("slider_m"))
+        stroke, ang = self.limits
+        fell = bool(self.trip is not None or angle.max(initial=0) > ang
+                    or slider.max(initial=0) > stroke)
+        return {
+            "duration_s": self.duration_s,
+            "max_angle_deg": math.degrees(float(angle.max(initial=0.0))),
+            "max_slider_m": float(slider.max(initial=0.0)),
+            "settle_s": self.settle_s(),
+            "fell": fell,
+            "trip": self.trip,
+            "realtime_factor": self.duration_s / self.wall_s if self.wall_s > 0 else None,
+            "flicks": [[t, dw] for t, dw in self.flicks],
+            **self.extra,
+        }
+
+
+def simulate(cfg: Config, duration: float, flicks: list[tuple[float, float]] | None = None,
+             cycle: ControlCycle | None = None) -> SimResult:
+    """Run the closed loop for ``duration`` simulated seconds."""
+    flicks = sorted(flicks or [])
+    backend = SimBackend(cfg, mode="lockstep")
+    cycle = cycle if cycle is not None else ControlCycle(cfg)
+    runner = CycleRunner(backend, cycle)
+    rig = backend.rig
+    period = cycle.period
+    n = max(1, round(duration / period))
+    rows = np.zeros((n, len(COLUMNS)))
+    codes = STATE_CODES
+    plant = rig.plant
+    pending = list(flicks)
+    backend.open()
+    wall0 = time.perf_counter()
+    try:
+        for k in range(n):
+            t = k * period
+            while pending and pending[0][0] <= t + 1e-12:
+                rig.flick(pending.pop(0)[1])
+            v = runner.tick(t)
+            row = rows[k]
+            row[0] = t
+            row[1] = plant.q1
+            row[2] = plant.q2
+            row[3] = plant.dp
+            row[4] = rig.valve_v if v is None else v
+            row[5:10] = cycle.x
+            row[10] = codes[cycle.state]
+    finally:
+        backend.close()
+    wall = time.perf_counter() - wall0
+    latch = cycle.latch
+    trip = ({"reason": latch.reason, "t_s": latch.t, "values": latch.values}
+            if latch.count else None)
+    return SimResult(rows=rows, flicks=flicks, trip=trip, wall_s=wall, duration_s=n * period,
+                     limits=(cfg.limits.stroke, cfg.limits.angle),
+                     extra={"rate_hz": cfg.controller.rate_hz, "gain": cycle.report.K.ravel().tolist(),
+                            "armed_at_s": _first_running(rows, period)})
+
+
+def _first_running(rows: np.ndarray, period: float) -> float | None:
+    idx = np.nonzero(rows[:, 10] == STATE_CODES["RUNNING"])[0]
+    return float(idx[0] * period) if idx.size else None
