@@ -78,12 +78,12 @@ sensors:
 
 estimator:
   # Full state from the three measurements [q1, q2, dp].
-  kind: filtered_derivative  # filtered_derivative | kalman
+  kind: kalman               # kalman | filtered_derivative (see README: friction table)
   derivative_cutoff_hz: 20.0 # corner of the filtered derivative s / (s / (2 pi fc) + 1) [Hz]
   lowpass_hz: null           # optional first-order low-pass on q1, q2, dp [Hz]; null = off
   kalman:                    # steady-state Kalman filter on the same ZOH model (kind: kalman)
-    force_noise: 5.0         # process noise: unmodelled force on the slider, 1 sigma [N]
-    torque_noise: 0.02       # process noise: disturbance torque on the pendulum [N m]
+    force_noise: 2.0         # process noise: unmodelled force on the slider, 1 sigma [N]
+    torque_noise: 0.005      # process noise: disturbance torque on the pendulum [N m]
     pressure_noise: 2.0e3    # process noise on dp [Pa]
     slider_noise: 2.0e-4     # measurement noise of q1 [m]
     angle_noise: 5.0e-4      # measurement noise of q2 [rad]
@@ -96,8 +96,8 @@ controller:
     # The paper started from Q = C'C, R = I. With dp in pascals that weighting is
     # meaningless (a pascal is not a metre), so Q comes from Bryson's rule instead:
     # Q_ii = 1 / (acceptable max of state i)^2, R = 1 / (acceptable valve excursion)^2.
-    state_max: [0.05, 0.5, 0.02, 0.5, 2.0e5]  # [m, m/s, rad, rad/s, Pa]
-    input_max: 5.0     # [V] from the null
+    state_max: [0.05, 0.5, 0.01, 0.5, 2.0e5]  # [m, m/s, rad, rad/s, Pa]
+    input_max: 2.0     # [V] from the null
     Q: null            # explicit Q (5 diagonal values or 5x5); overrides state_max
     R: null            # explicit R [1/V^2]; overrides input_max
   pd:

@@ -151,8 +151,8 @@ class SensorsConfig(Section):
 class KalmanConfig(Section):
     """Steady-state Kalman filter on the discretised linear model."""
 
-    force_noise: PosFloat = 5.0  # process noise: unmodelled force on the slider, 1 sigma [N]
-    torque_noise: PosFloat = 0.02  # process noise: disturbance torque on the pendulum [N m]
+    force_noise: PosFloat = 2.0  # process noise: unmodelled force on the slider, 1 sigma [N]
+    torque_noise: PosFloat = 0.005  # process noise: disturbance torque on the pendulum [N m]
     pressure_noise: PosFloat = 2.0e3  # process noise on dp [Pa]
     slider_noise: PosFloat = 2.0e-4  # measurement noise of q1, 1 sigma [m]
     angle_noise: PosFloat = 5.0e-4  # measurement noise of q2 [rad]
@@ -160,7 +160,7 @@ class KalmanConfig(Section):
 
 
 class EstimatorConfig(Section):
-    kind: Literal["filtered_derivative", "kalman"] = "filtered_derivative"
+    kind: Literal["filtered_derivative", "kalman"] = "kalman"
     derivative_cutoff_hz: PosFloat = 20.0  # corner of the dirty derivative s/(s/wc + 1)
     lowpass_hz: PosFloat | None = None  # optional first-order low-pass on q1, q2, dp
     kalman: KalmanConfig = KalmanConfig()
@@ -170,8 +170,8 @@ class EstimatorConfig(Section):
 class LqrConfig(Section):
     """LQR weights. Default: Bryson's rule from acceptable maxima, Q_ii = 1/max_i^2."""
 
-    state_max: list[PosFloat] = [0.05, 0.5, 0.02, 0.5, 2.0e5]  # [m, m/s, rad, rad/s, Pa]
-    input_max: PosFloat = 5.0  # acceptable valve excursion from null [V]
+    state_max: list[PosFloat] = [0.05, 0.5, 0.01, 0.5, 2.0e5]  # [m, m/s, rad, rad/s, Pa]
+    input_max: PosFloat = 2.0  # acceptable valve excursion from null [V]
     Q: list[float] | list[list[float]] | None = None  # explicit Q (5 diagonal or 5x5); wins
     R: PosFloat | None = None  # explicit R [1/V^2]; wins over input_max
 

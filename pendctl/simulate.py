@@ -84,10 +84,14 @@ class SimResult:
 
 
 def simulate(cfg: Config, duration: float, flicks: list[tuple[float, float]] | None = None,
-             cycle: ControlCycle | None = None) -> SimResult:
-    """Run the closed loop for ``duration`` simulated seconds."""
+             cycle: ControlCycle | None = None, backend: SimBackend | None = None) -> SimResult:
+    """Run the closed loop for ``duration`` simulated seconds.
+
+    ``cycle`` lets a controller designed for one plant run on another (the paper's
+    Fig. 5); ``backend`` lets a test put a reference integrator behind the rig.
+    """
     flicks = sorted(flicks or [])
-    backend = SimBackend(cfg, mode="lockstep")
+    backend = backend if backend is not None else SimBackend(cfg, mode="lockstep")
     cycle = cycle if cycle is not None else ControlCycle(cfg)
     runner = CycleRunner(backend, cycle)
     rig = backend.rig

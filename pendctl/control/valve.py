@@ -30,12 +30,14 @@ class ValveOutput:
         """Nearest producible voltage inside the span; NaN goes to the null's code."""
         if wanted != wanted:  # NaN: never let it reach the D/A
             wanted = self.null
-        code = int((wanted - self._vmin_dac) / self._lsb + 0.5)
+        pos = (wanted - self._vmin_dac) / self._lsb + 0.5  # clamp as a float: inf never reaches int()
         sat = False
-        if code < self._lo:
+        if pos < self._lo:
             code, sat = self._lo, True
-        elif code > self._hi:
+        elif pos >= self._hi + 1:
             code, sat = self._hi, True
+        else:
+            code = int(pos)
         self.saturated = sat
         return self._vmin_dac + code * self._lsb
 
