@@ -97,9 +97,11 @@ def simulate(cfg: Config, duration: float, flicks: list[tuple[float, float]] | N
     rig = backend.rig
     period = cycle.period
     n = max(1, round(duration / period))
-    rows = np.zeros((n, len(COLUMNS)))
+    ncol = len(COLUMNS)
+    flat = [0.0] * (n * ncol)  # a Python list: cheaper per element than numpy item writes
     codes = STATE_CODES
     plant = rig.plant
+    x = cycle.x
     pending = list(flicks)
     backend.open()
     wall0 = time.perf_counter()
@@ -109,16 +111,12 @@ def simulate(cfg: Config, duration: float, flicks: list[tuple[float, float]] | N
             while pending and pending[0][0] <= t + 1e-12:
                 rig.flick(pending.pop(0)[1])
             v = runner.tick(t)
-            row = rows[k]
-            row[0] = t
-            row[1] = plant.q1
-            row[2] = plant.q2
-            row[3] = plant.dp
-            row[4] = rig.valve_v if v is None else v
-            row[5:10] = cycle.x
-            row[10] = codes[cycle.state]
+            i = k * ncol
+            flat[i:i + 11] = (t, plant.q1, plant.q2, plant.dp, rig.valve_v if v is None else v,
+                              x[0], x[1], x[2], x[3], x[4], codes[cycle.state])
     finally:
         backend.close()
+    rows = np.array(flat).reshape(n, ncol)
     wall = time.perf_counter() - wall0
     latch = cycle.latch
     trip = ({"reason": latch.reason, "t_s": latch.t, "values": latch.values}

@@ -7,12 +7,11 @@ truth (where the rig really is) for tests and recordings.
 
 from __future__ import annotations
 
-import random
+import numpy as np
 
 from pendctl.config import Config
 from pendctl.control.sensors import SensorMap
 from pendctl.model import Plant, PlantParams
-from pendctl.model.quantise import adc_quantise
 
 
 class SimRig:
@@ -23,13 +22,17 @@ class SimRig:
         self.cfg = cfg
         self.plant = Plant(PlantParams.from_config(cfg), max_step=sim.max_step_s)
         self.plant.set_state((sim.initial_slider, 0.0, sim.initial_angle, 0.0, 0.0))
-        self.rng = random.Random(sim.seed)
+        self.rng = np.random.default_rng(sim.seed)
+        self._noise: list[float] = []  # unit normals drawn in blocks: a draw per sample is slow
+        self._ni = 0
         self._map = SensorMap(cfg.sensors)  # nominal offsets: the sensors' physics
         n = sim.noise
         self._sigma = (n.slider, n.angle, n.pressure_a, n.pressure_b)
         self._pmean = sim.chamber_mean_pressure
         self._fs = cfg.sensors.adc_range
         self._bits = cfg.sensors.adc_bits
+        self._top = (1 << self._bits) - 1
+        self._codes_per_volt = (1 << self._bits) / (2.0 * self._fs)  # as pendctl.model.quantise
         self.valve_v = cfg.valve.null_voltage  # what the valve amplifier receives
         self.broken: dict[int, float] = {}  # channel index -> forced volts (wire break)
 
@@ -47,20 +50,26 @@ class SimRig:
         self.plant.flick(dw)
 
     def volts(self) -> tuple[float, float, float, float]:
-        """Analogue inputs now, noisy, as the A/D quantises them."""
+        """Analogue inputs now, noisy, as the A/D quantises them (offset binary, clipped)."""
         p = self.plant
         half = 0.5 * p.dp
         v = self._map.to_volts(p.q1, p.q2, self._pmean + half, self._pmean - half)
-        g, s, fs, bits = self.rng.gauss, self._sigma, self._fs, self._bits
-        out = (
-            adc_quantise(v[0] + g(0.0, s[0]), fs, bits),
-            adc_quantise(v[1] + g(0.0, s[1]), fs, bits),
-            adc_quantise(v[2] + g(0.0, s[2]), fs, bits),
-            adc_quantise(v[3] + g(0.0, s[3]), fs, bits),
-        )
+        i = self._ni
+        if i + 4 > len(self._noise):
+            self._noise = self.rng.standard_normal(4096).tolist()
+            i = 0
+        nz, s = self._noise, self._sigma
+        self._ni = i + 4
+        fs, top = self._fs, self._top
+        k = self._codes_per_volt
+        out = []
+        for j in range(4):
+            code = int((v[j] + nz[i + j] * s[j] + fs) * k + 0.5)
+            code = 0 if code < 0 else (top if code > top else code)
+            out.append(code / k - fs)
         if self.broken:
-            out = tuple(self.broken.get(i, x) for i, x in enumerate(out))
-        return out
+            out = [self.broken.get(c, x) for c, x in enumerate(out)]
+        return (out[0], out[1], out[2], out[3])
 
     def truth(self) -> dict[str, float]:
         p = self.plant

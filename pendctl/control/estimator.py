@@ -116,29 +116,28 @@ def kalman_gain(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, cfg: EstimatorCon
 class KalmanEstimator:
     """Predictor-corrector with a fixed gain; 5x5 products in plain floats."""
 
-    __slots__ = ("_ad", "_bd", "_m", "_pred", "x")
+    __slots__ = ("_ad", "_bd", "_m", "x")
 
     def __init__(self, Ad: np.ndarray, Bd: np.ndarray, M: np.ndarray):
         self._ad = tuple(tuple(float(v) for v in row) for row in Ad)
         self._bd = tuple(float(v) for v in Bd.ravel())
         self._m = tuple(tuple(float(v) for v in row) for row in M)
-        self._pred = [0.0] * 5
         self.x = [0.0] * 5
 
     def prime(self, q1: float, q2: float, dp: float) -> None:
         x = self.x
         x[0], x[1], x[2], x[3], x[4] = q1, 0.0, q2, 0.0, dp
-        self._pred[:] = x
 
     def update(self, q1: float, q2: float, dp: float, u_prev: float) -> list[float]:
         # predict from the last corrected estimate and the command actually applied
-        x, p, ad, bd = self.x, self._pred, self._ad, self._bd
-        for i in range(5):
-            r = ad[i]
-            p[i] = r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3] * x[3] + r[4] * x[4] + bd[i] * u_prev
+        x, ad, bd, m = self.x, self._ad, self._bd, self._m
+        x0, x1, x2, x3, x4 = x
+        p = [r[0] * x0 + r[1] * x1 + r[2] * x2 + r[3] * x3 + r[4] * x4 + b * u_prev
+             for r, b in zip(ad, bd, strict=True)]
         e0, e1, e2 = q1 - p[0], q2 - p[2], dp - p[4]
-        m = self._m
-        for i in range(5):
-            r = m[i]
-            x[i] = p[i] + r[0] * e0 + r[1] * e1 + r[2] * e2
+        x[0] = p[0] + m[0][0] * e0 + m[0][1] * e1 + m[0][2] * e2
+        x[1] = p[1] + m[1][0] * e0 + m[1][1] * e1 + m[1][2] * e2
+        x[2] = p[2] + m[2][0] * e0 + m[2][1] * e1 + m[2][2] * e2
+        x[3] = p[3] + m[3][0] * e0 + m[3][1] * e1 + m[3][2] * e2
+        x[4] = p[4] + m[4][0] * e0 + m[4][1] * e1 + m[4][2] * e2
         return x
