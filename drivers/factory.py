@@ -13,4 +13,15 @@ def make_backend(cfg: Config) -> Backend:
         from drivers.sim.backend import SimBackend
 
         return SimBackend(cfg)
+    if kind == "pcl812":
+        from drivers.pcl812.card import Pcl812Card
+
+        p = cfg.backend.pcl812
+        if p.transport == "devport":
+            from drivers.pcl812.portio import DevPort
+
+            return Pcl812Card(cfg, DevPort(p.device))
+        from drivers.pcl812.bridge import SerialBridge
+
+        return Pcl812Card(cfg, SerialBridge(p.device, p.baudrate, p.link_timeout_s))
     raise NotImplementedError(f"backend kind {kind!r} is not built yet")

@@ -1,0 +1,177 @@
+"""Port I/O for the PCL-812PG: ``inb``/``outb`` plus a batch of one cycle's operations.
+
+A batch is a sequence of ops, each a 4-tuple ``(kind, port, a, b)``:
+
+    (WRITE, port, value, 0)      outb(port, value)
+    (READ,  port, 0, 0)          inb(port) -> one result (0..255)
+    (POLL,  port, mask, tries)   inb(port) until (value & mask) == 0, at most ``tries``
+                                 times -> one result: the tries used (1..tries), or
+                                 POLL_TIMEOUT (-1); the rest of the batch is skipped
+    (DELAY, 0, microseconds, 0)  a busy wait (the multiplexer settle)
+
+``run(ops)`` executes a batch and returns the results of its READ and POLL ops in
+order. ``post(ops)`` may return before the batch has executed (the serial bridge
+sends it without waiting); it is executed before any later batch, and a failure
+is reported by a later call. Two transports implement this: :class:`DevPort`
+(here) and :class:`drivers.pcl812.bridge.SerialBridge`; the register-level
+emulator (:mod:`drivers.sim.emulator`) implements it too.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, runtime_checkable
+
+from drivers.base import DeviceMissing, DriverError, PermissionRefused
+
+WRITE, READ, POLL, DELAY = 1, 2, 3, 4
+POLL_TIMEOUT = -1
+Op = tuple[int, int, int, int]
+
+
+def w(port: int, value: int) -> Op:
+    return (WRITE, port, value & 0xFF, 0)
+
+
+def r(port: int) -> Op:
+    return (READ, port, 0, 0)
+
+
+def poll(port: int, mask: int, tries: int) -> Op:
+    return (POLL, port, mask & 0xFF, tries)
+
+
+def delay(us: float) -> Op:
+    return (DELAY, 0, max(0, min(0xFFFF, int(us + 0.999))), 0)
+
+
+@runtime_checkable
+class PortIO(Protocol):
+    def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def inb(self, port: int) -> int: ...
+
+    def outb(self, port: int, value: int) -> None: ...
+
+    def run(self, ops: Sequence[Op]) -> list[int]: ...
+
+    def post(self, ops: Sequence[Op]) -> None: ...
+
+    def stats(self) -> dict[str, Any]: ...
+
+
+def busy_wait_us(us: int) -> None:
+    """Spin for ``us`` microseconds (a sleep would cost a scheduler round trip)."""
+    end = time.perf_counter_ns() + us * 1000
+    while time.perf_counter_ns() < end:
+        pass
+
+
+def execute(inb: Callable[[int], int], outb: Callable[[int, int], None], ops: Sequence[Op],
+            wait_us: Callable[[int], None] = busy_wait_us) -> list[int]:
+    """Run a batch against a pair of port functions; shared by every executor."""
+    out: list[int] = []
+    for kind, port, a, b in ops:
+        if kind == WRITE:
+            outb(port, a)
+        elif kind == READ:
+            out.append(inb(port))
+        elif kind == POLL:
+            for i in range(1, b + 1):
+                if not inb(port) & a:
+                    out.append(i)
+                    break
+            else:
+                out.append(POLL_TIMEOUT)
+                return out  # the card never became ready: the rest is meaningless
+        elif kind == DELAY:
+            wait_us(a)
+        else:
+            raise ValueError(f"unknown port op kind {kind}")
+    return out
+
+
+def open_error(exc: OSError, device: str, what: str = "port I/O device") -> DriverError:
+    """An OSError from opening ``device`` as the typed, one-line driver error."""
+    if exc.errno in (errno.EACCES, errno.EPERM):
+        return PermissionRefused(
+            f"pendctl: {device}: permission refused ({os.strerror(exc.errno)}): port I/O through "
+            "/dev/port needs CAP_SYS_RAWIO (run as root, or grant it: setcap cap_sys_rawio+ep), "
+            "and a kernel without lockdown")
+    if exc.errno in (errno.ENOENT, errno.ENODEV, errno.ENXIO, errno.ENOTDIR):
+        return DeviceMissing(f"pendctl: {device}: no such {what} ({os.strerror(exc.errno)}); "
+                             "check backend.pcl812.device (for /dev/port: CONFIG_DEVPORT)")
+    return DeviceMissing(f"pendctl: {device}: cannot open {what} "
+                         f"({os.strerror(exc.errno) if exc.errno else exc})")
+
+
+class DevPort:
+    """``/dev/port``: the file offset is the port; one byte read or written is one inb/outb.
+
+    Opened unbuffered with ``os.open``; ``os.pread(fd, 1, port)`` and
+    ``os.pwrite(fd, b, port)``, one syscall per access. A regular file works the
+    same way, which is how the tests exercise it.
+    """
+
+    name = "devport"
+
+    def __init__(self, device: str = "/dev/port"):
+        self.device = device
+        self._fd: int | None = None
+        self.batches = 0
+        self.accesses = 0
+
+    def open(self) -> None:
+        if self._fd is not None:
+            return
+        try:
+            self._fd = os.open(self.device, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+        except IsADirectoryError:
+            raise DeviceMissing(f"pendctl: {self.device}: is a directory, expected the port I/O "
+                                "device (/dev/port)") from None
+        except OSError as exc:
+            raise open_error(exc, self.device) from None
+
+    def close(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+    def _need(self) -> int:
+        if self._fd is None:
+            raise DriverError(f"{self.device}: not open")
+        return self._fd
+
+    def inb(self, port: int) -> int:
+        self.accesses += 1
+        try:
+            b = os.pread(self._need(), 1, port)
+        except OSError as exc:
+            raise DriverError(f"{self.device}: inb(0x{port:x}) failed: {exc.strerror}") from None
+        if len(b) != 1:
+            raise DriverError(f"{self.device}: inb(0x{port:x}) read nothing (beyond the end?)")
+        return b[0]
+
+    def outb(self, port: int, value: int) -> None:
+        self.accesses += 1
+        try:
+            n = os.pwrite(self._need(), bytes((value & 0xFF,)), port)
+        except OSError as exc:
+            raise DriverError(f"{self.device}: outb(0x{port:x}) failed: {exc.strerror}") from None
+        if n != 1:
+            raise DriverError(f"{self.device}: outb(0x{port:x}) wrote {n} bytes")
+
+    def run(self, ops: Sequence[Op]) -> list[int]:
+        self.batches += 1
+        return execute(self.inb, self.outb, ops)
+
+    post = run  # local port I/O: the write has happened when the call returns
+
+    def stats(self) -> dict[str, Any]:
+        return {"transport": self.name, "device": self.device, "batches": self.batches,
+                "accesses": self.accesses}
