@@ -1,0 +1,245 @@
+"""Daemon commands: start, stop, status, reset, flick, record, bench.
+
+``start`` and ``bench`` run here; the others are clients of the control
+socket, found from ``--socket PATH`` or the ``daemon.socket`` of ``--config
+FILE`` (default /run/pendctl/pendctl.sock). No daemon: one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+from pendctl.config import DaemonConfig, load_config
+from pendctl.errors import UserError
+
+DEFAULT_SOCKET = DaemonConfig().socket
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from pendctl.cli.main import config_args
+
+    p = sub.add_parser("start", help="run the controller daemon in the foreground")
+    config_args(p)
+    p.set_defaults(func=cmd_start)
+
+    p = sub.add_parser("stop", help="stop the running daemon (valve to null) and wait for it")
+    _client_args(p, config_args)
+    p.add_argument("--timeout", type=float, default=15.0, metavar="S",
+                   help="seconds to wait for the daemon to exit (default 15)")
+    p.set_defaults(func=cmd_stop)
+
+    p = sub.add_parser("status", help="state, loop statistics and trip of the running daemon")
+    _client_args(p, config_args)
+    p.add_argument("--json", action="store_true", help="print the status as JSON")
+    p.add_argument("--watch", nargs="?", type=float, const=1.0, default=None, metavar="S",
+                   help="repeat every S seconds (default 1) until Ctrl-C")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("reset", help="clear a latched FAULT; re-arms only through the capture window")
+    _client_args(p, config_args)
+    p.set_defaults(func=cmd_reset)
+
+    p = sub.add_parser("flick", help="simulated rig only: add DW rad/s to the pendulum")
+    p.add_argument("dw", type=float, metavar="DW", help="angular velocity to add [rad/s]")
+    _client_args(p, config_args)
+    p.set_defaults(func=cmd_flick)
+
+    p = sub.add_parser("record", help="stream telemetry from the running daemon into a CSV")
+    _client_args(p, config_args)
+    p.add_argument("--duration", type=float, required=True, metavar="S", help="seconds to record")
+    p.add_argument("--out", required=True, metavar="CSV", help="output file (same format as simulate --out)")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("bench", help="run the loop with the valve held at null; print latency figures")
+    config_args(p)
+    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds (default 10)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest alongside")
+    p.set_defaults(func=cmd_bench)
+
+
+def _client_args(p: argparse.ArgumentParser, config_args) -> None:
+    config_args(p, required=False)
+    p.add_argument("--socket", metavar="PATH",
+                   help=f"control socket (default: daemon.socket of --config, else {DEFAULT_SOCKET})")
+
+
+def socket_path(args: argparse.Namespace) -> str:
+    if args.socket:
+        return args.socket
+    if args.config:
+        lc = load_config(args.config, args.overrides)
+        return str(lc.resolve(lc.config.daemon.socket))
+    return DEFAULT_SOCKET
+
+
+def _seconds(value: float, flag: str, maximum: float = 24 * 3600.0) -> float:
+    if not (math.isfinite(value) and 0 < value <= maximum):
+        raise UserError(f"pendctl: {flag}: got {value:g}, expected seconds in (0, {maximum:g}]")
+    return value
+
+
+# ---------------------------------------------------------------------- start / bench
+def cmd_start(args: argparse.Namespace) -> int:
+    from pendctl.daemon.supervisor import Daemon
+
+    lc = load_config(args.config, args.overrides)
+    tty = sys.stdout if sys.stdout.isatty() else None
+    return Daemon(lc, tty=tty).run()
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from pendctl.daemon.bench import format_bench, run_bench
+    from pendctl.daemon.client import Client
+
+    lc = load_config(args.config, args.overrides)
+    duration = _seconds(args.duration, "--duration", 3600.0)
+    sock = str(lc.resolve(lc.config.daemon.socket))
+    try:
+        Client(sock, 1.0).connect().close()
+    except UserError:
+        pass  # no daemon: good
+    else:
+        raise UserError(f"pendctl: bench: a daemon is running on {sock}; stop it first "
+                        "(the bench drives the same backend)")
+    r = run_bench(lc, duration, use_cyclictest=not args.no_cyclictest)
+    if args.json:
+        print(json.dumps(r))
+    else:
+        print("\n".join(format_bench(r)))
+    return 0
+
+
+# ---------------------------------------------------------------------- clients
+def cmd_stop(args: argparse.Namespace) -> int:
+    from pendctl.daemon.client import Client, request
+
+    path = socket_path(args)
+    timeout = _seconds(args.timeout, "--timeout", 600.0)
+    reply = request(path, "stop")
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            Client(path, 1.0).connect().close()
+        except UserError:
+            print(f"pendctl: daemon (pid {reply.get('pid')}) stopped, valve at null")
+            return 0
+        time.sleep(0.05)
+    raise UserError(f"pendctl: stop: the daemon (pid {reply.get('pid')}) on {path} did not exit "
+                    f"within {timeout:g} s")
+
+
+def _fmt_stats(name: str, d: dict | None, unit: str, digits: int) -> str:
+    if not d:
+        return f"{name}: no samples yet"
+    return (f"{name} [{unit}]: min {d['min']:.{digits}f}  p50 {d['p50']:.{digits}f}  "
+            f"p99 {d['p99']:.{digits}f}  max {d['max']:.{digits}f}")
+
+
+def format_status(st: dict) -> list[str]:
+    c = st["cycle"]
+    loop = st["loop"]
+    b = st["backend"]
+    lines = [
+        f"pendctl daemon pid {st['pid']}, up {st['uptime_s']:.0f} s, config {st['config']}"
+        + (f" {' '.join('--set ' + o for o in st['overrides'])}" if st["overrides"] else ""),
+        f"backend {b['name']}{' (simulated)' if b['simulated'] else ''} at {st['rate_hz']:g} Hz",
+        f"state {st['state']} (armed {c['arms']} times, {c['trips']} trips)",
+        f"slider {c['slider_m'] * 1e3:+.1f} mm  angle {c['angle_deg']:+.2f} deg  dp {c['dp_pa']:+.0f} Pa  "
+        f"valve {c['valve_v']:.3f} V",
+        f"loop: {loop['cycles']} cycles, overruns {loop['overruns']} (missed periods "
+        f"{loop['missed_periods']})",
+        "  " + _fmt_stats("wake latency", loop.get("wake_ms"), "ms", 3),
+        "  " + _fmt_stats("compute", loop.get("compute_us"), "us", 1),
+    ]
+    t = st.get("trip")
+    if t:
+        vals = ", ".join(f"{k}={v}" for k, v in t["values"].items())
+        lines.append(f"TRIP {t['reason']} at t={t['t']:.3f} s ({vals}); `pendctl reset` re-arms "
+                     "through the capture window")
+    rt = st.get("realtime") or []
+    if rt:
+        lines.append("real-time: " + "; ".join(
+            f"{s['step']} {'applied' if s['applied'] else 'refused'} ({s['detail']})" for s in rt))
+    if st.get("flight_recordings"):
+        lines.append(f"flight recordings: {', '.join(st['flight_recordings'][-3:])}")
+    return lines
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from pendctl.daemon.client import Client
+
+    path = socket_path(args)
+    if args.watch is not None:
+        _seconds(args.watch, "--watch", 3600.0)
+    with Client(path) as c:
+        while True:
+            st = c.request("status")
+            if args.json:
+                print(json.dumps(st), flush=True)
+            elif args.watch is not None:
+                from pendctl.daemon.monitor import format_line
+
+                print(format_line(st), flush=True)
+            else:
+                print("\n".join(format_status(st)))
+            if args.watch is None:
+                return 0
+            time.sleep(args.watch)
+
+
+def cmd_reset(args: argparse.Namespace) -> int:
+    from pendctl.daemon.client import request
+
+    r = request(socket_path(args), "reset")
+    if r.get("reset"):
+        print(f"pendctl: reset: cleared the {r.get('was')} fault; {r.get('message')}")
+    else:
+        print(f"pendctl: reset: {r.get('message')}")
+    return 0
+
+
+def cmd_flick(args: argparse.Namespace) -> int:
+    from pendctl.daemon.client import request
+
+    if not math.isfinite(args.dw):
+        raise UserError(f"pendctl: flick: DW: got {args.dw}, expected a finite rate in rad/s")
+    r = request(socket_path(args), "flick", dw=args.dw)
+    print(f"pendctl: flick: added {r['dw']:+g} rad/s to the pendulum (state {r['state']})")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from pendctl.cli.offline import _writable
+    from pendctl.daemon.client import Client
+    from pendctl.telemetry import COLUMNS, write_csv
+
+    path = socket_path(args)
+    duration = _seconds(args.duration, "--duration")
+    _writable(args.out, "--out")
+    chunks = []
+    end = {}
+    with Client(path) as c:
+        for part in c.stream("record", timeout=10.0, duration=duration):
+            if "columns" in part and list(part["columns"]) != list(COLUMNS):
+                raise UserError(f"pendctl: record: the daemon sends columns {part['columns']}, "
+                                "expected this version's; update pendctl on both sides")
+            if "rows" in part:
+                chunks.append(np.asarray(part["rows"], dtype=float).reshape(-1, len(COLUMNS)))
+            if part.get("end"):
+                end = part
+    rows = np.concatenate(chunks) if chunks else np.empty((0, len(COLUMNS)))
+    tmp = args.out + ".tmp"
+    write_csv(tmp, rows)
+    os.replace(tmp, args.out)
+    note = f", {end.get('dropped')} dropped" if end.get("dropped") else ""
+    stop = " (the daemon stopped)" if end.get("reason") == "daemon stopping" else ""
+    print(f"pendctl: recorded {len(rows)} samples{note} to {args.out}{stop}")
+    return 0

@@ -1,0 +1,35 @@
+"""The flight recorder: on a trip, the last ``flight_recorder_s`` of telemetry as CSV.
+
+Called from the monitor thread, never from the loop: the ring keeps more
+than the recorded span, so the rows are still there when the copy is taken.
+Written to a temporary name and renamed, so a file in the folder is whole.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+from pendctl.telemetry import Telemetry, write_csv
+
+
+class FlightRecorder:
+    def __init__(self, telemetry: Telemetry, directory: str | Path, seconds: float, rate_hz: float):
+        self.telemetry = telemetry
+        self.directory = Path(directory)
+        self.rows = max(1, round(seconds * rate_hz))
+        self.written: list[str] = []
+
+    def dump(self, reason: str, trip_number: int) -> Path:
+        """Write the recording now; raises OSError when the folder is not writable."""
+        rows = self.telemetry.last(self.rows)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tag = re.sub(r"[^A-Za-z0-9_]+", "_", reason)[:40] or "trip"
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        path = self.directory / f"trip-{stamp}-{trip_number:03d}-{tag}.csv"
+        tmp = path.with_name(path.name + ".tmp")
+        write_csv(tmp, rows)
+        tmp.replace(path)
+        self.written.append(str(path))
+        return path

@@ -1,0 +1,415 @@
+"""The daemon in a subprocess on the simulated rig, driven through its socket and the CLI.
+
+Every wait is bounded and generous: this VM stalls for several milliseconds at
+a time, so nothing here asserts a tight timing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pendctl.daemon.client import Client, request
+from pendctl.errors import UserError
+from pendctl.telemetry import COLUMNS, STATE_CODES, read_csv
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "pendulum.yaml"
+NULL_V = 5.0  # valve.null_voltage in config/pendulum.yaml
+LSB = 10.0 / 4095  # one D/A step: the cycle writes the code nearest the null (5.0012 V)
+# this VM stalls for several ms (HARDWARE.md): keep the latency trip out of the way of the
+# tests that are not about it, so a stall does not drop the pendulum mid-test
+RELAXED = ("limits.max_latency_ms=150",)
+
+
+def pendctl(*args: str, timeout: float = 60.0, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pendctl", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+class DaemonProc:
+    """`pendctl start` in a subprocess with its socket and flight recorder in ``tmp``."""
+
+    def __init__(self, tmp: Path, *sets: str, env: dict | None = None, argv: list[str] | None = None):
+        self.tmp = tmp
+        self.sock = str(tmp / "s.sock")
+        self.frdir = tmp / "flight"
+        self.err_path = tmp / "daemon.stderr"
+        self.out_path = tmp / "daemon.stdout"
+        overrides = [f"daemon.socket={self.sock}", f"daemon.flight_recorder_dir={self.frdir}", *sets]
+        cmd = argv or [sys.executable, "-m", "pendctl", "start", "--config", str(CONFIG)]
+        for o in overrides:
+            cmd += ["--set", o]
+        self._err = open(self.err_path, "w")  # noqa: SIM115 - closed in close()
+        self._out = open(self.out_path, "w")  # noqa: SIM115
+        self.p = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, cwd=ROOT,
+                                  env=env if env is not None else os.environ.copy())
+
+    # ---------------------------------------------------------------- lifecycle
+    def __enter__(self) -> DaemonProc:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.p.pid, signal.SIGCONT)
+                self.p.kill()
+            self.p.wait(10)
+        self._err.close()
+        self._out.close()
+
+    def wait(self, timeout: float = 30.0) -> int:
+        return self.p.wait(timeout)
+
+    def wait_socket(self, timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.p.poll() is not None:
+                raise AssertionError(f"daemon exited {self.p.returncode}: {self.stderr()[-2000:]}")
+            try:
+                request(self.sock, "status", timeout=2.0)
+                return
+            except UserError:
+                time.sleep(0.05)
+        raise AssertionError(f"no socket after {timeout} s: {self.stderr()[-2000:]}")
+
+    # ---------------------------------------------------------------- talking
+    def status(self) -> dict:
+        return request(self.sock, "status", timeout=5.0)
+
+    def ask(self, cmd: str, **args) -> dict:
+        with Client(self.sock, 5.0) as c:
+            c.send(cmd, **args)
+            return c.receive(cmd)
+
+    def wait_state(self, state: str, timeout: float = 20.0) -> dict:
+        end = time.monotonic() + timeout
+        st: dict = {}
+        while time.monotonic() < end:
+            st = self.status()
+            if st["state"] == state:
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"state {st.get('state')} after {timeout} s, expected {state}; "
+                             f"trip {st.get('trip')}")
+
+    def cli(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        return pendctl(*args, "--socket", self.sock, timeout=timeout)
+
+    # ---------------------------------------------------------------- output
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def events(self) -> list[dict]:
+        out = []
+        for line in self.stderr().splitlines():
+            with contextlib.suppress(ValueError):
+                out.append(json.loads(line))
+        return out
+
+    def event(self, name: str) -> dict:
+        found = [e for e in self.events() if e.get("event") == name]
+        assert found, f"no {name!r} event in: {self.stderr()[-2000:]}"
+        return found[-1]
+
+
+def assert_stopped_at_null(d: DaemonProc, reason: str) -> None:
+    ev = d.event("stopped")
+    assert ev["exit_code"] == 0
+    assert reason in ev["reason"]
+    assert ev["valve_v"] == NULL_V  # the last command the daemon wrote
+    assert ev["sim_valve_v"] == NULL_V  # what the simulated valve really holds
+    assert not os.path.exists(d.sock)  # socket removed on the way out
+    assert "Traceback" not in d.stderr()
+
+
+# ============================================================================ tests
+def test_arms_holds_10s_with_flicks_then_pendctl_stop(tmp_path):
+    with DaemonProc(tmp_path, *RELAXED) as d:
+        d.wait_socket()
+        st = d.wait_state("RUNNING", 20)  # upright at rest: held in the window, it arms
+        assert st["cycle"]["arms"] == 1
+        r = d.cli("flick", "0.3")  # through the CLI once ...
+        assert r.returncode == 0, r.stderr
+        assert "added +0.3 rad/s" in r.stdout
+        t_end = time.monotonic() + 10.0
+        flicks = [-0.4, 0.5, -0.3, 0.4]
+        max_angle = 0.0
+        while time.monotonic() < t_end:  # ... then through the socket, every ~2 s
+            if flicks and t_end - time.monotonic() < 10.0 - 2.0 * (5 - len(flicks)):
+                rep = d.ask("flick", dw=flicks.pop(0))
+                assert rep["ok"], rep
+            st = d.status()
+            assert st["state"] == "RUNNING", st["trip"]
+            max_angle = max(max_angle, abs(st["cycle"]["angle_deg"]))
+            time.sleep(0.1)
+        assert not flicks
+        assert max_angle > 0.2  # the flicks did move it ...
+        st = d.status()
+        assert st["state"] == "RUNNING" and st["trip"] is None  # ... and it held
+        loop = st["loop"]
+        assert loop["cycles"] > 1000  # 200 Hz for > 10 s, with room for stalls
+        for key in ("wake_ms", "compute_us"):
+            assert set(loop[key]) == {"min", "p50", "p99", "max"}
+            assert 0 <= loop[key]["min"] <= loop[key]["p50"] <= loop[key]["p99"] <= loop[key]["max"]
+        assert "overruns" in loop and "missed_periods" in loop
+        assert st["config"] == str(CONFIG) and st["backend"]["simulated"] is True
+        assert [s["step"] for s in st["realtime"]][-1] == "sched_fifo"  # applied or refused, logged
+        human = d.cli("status")
+        assert human.returncode == 0 and "state RUNNING" in human.stdout and "wake latency" in human.stdout
+        stop = d.cli("stop")
+        assert stop.returncode == 0, stop.stderr
+        assert "stopped" in stop.stdout
+        assert d.wait(30) == 0
+    assert_stopped_at_null(d, "pendctl stop")
+    events = [e["event"] for e in d.events()]
+    assert events.count("flick") == 5
+    assert "loop_stats" in events  # at most one a status interval, never per cycle
+    assert events.count("loop_stats") <= d.event("stopped")["cycles"] / 200 + 2
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_is_a_controlled_stop(tmp_path, sig):
+    with DaemonProc(tmp_path, *RELAXED) as d:
+        d.wait_socket()
+        d.wait_state("RUNNING", 20)
+        d.p.send_signal(sig)
+        assert d.wait(30) == 0
+    assert_stopped_at_null(d, sig.name)
+
+
+def test_socket_is_owner_only_and_a_second_daemon_is_refused(tmp_path):
+    with DaemonProc(tmp_path, *RELAXED) as d:
+        d.wait_socket()
+        assert os.stat(d.sock).st_mode & 0o777 == 0o600
+        r = pendctl("start", "--config", str(CONFIG), "--set", f"daemon.socket={d.sock}",
+                    "--set", f"daemon.flight_recorder_dir={tmp_path}")
+        assert r.returncode == 2
+        err = r.stderr.strip().splitlines()
+        assert "already running" in err[-1] and "Traceback" not in r.stderr
+        assert d.status()["state"] in ("IDLE", "RUNNING")  # the first one is untouched
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+
+
+def test_trip_latches_records_and_reset_rearms_only_inside_the_window(tmp_path):
+    with DaemonProc(tmp_path, "limits.stroke=0.06", *RELAXED) as d:
+        d.wait_socket()
+        d.wait_state("RUNNING", 20)
+        time.sleep(1.5)  # some history for the recorder
+        assert d.ask("flick", dw=2.0)["ok"]  # the slider must run past 60 mm to catch it
+        st = d.wait_state("FAULT", 10)
+        trip = st["trip"]
+        assert trip["reason"] in ("stroke", "angle"), trip
+        assert trip["values"]["state_before"] == "RUNNING"
+        assert abs(st["cycle"]["valve_v"] - NULL_V) <= LSB / 2  # the null's D/A code, and held
+        # the flight recorder wrote the last seconds before the trip
+        end = time.monotonic() + 10
+        while not list(d.frdir.glob("trip-*.csv")) and time.monotonic() < end:
+            time.sleep(0.05)
+        files = list(d.frdir.glob("trip-*.csv"))
+        assert len(files) == 1, d.stderr()[-2000:]
+        data = read_csv(files[0])
+        assert list(data) == list(COLUMNS)
+        assert len(data["t_s"]) >= 200  # seconds of history at 200 Hz
+        assert STATE_CODES["RUNNING"] in data["state"] and data["state"][-1] == STATE_CODES["FAULT"]
+        assert d.event("trip")["reason"] == trip["reason"]
+        # it stays latched: no re-arm by itself
+        time.sleep(1.0)
+        assert d.status()["state"] == "FAULT"
+        # reset while the pendulum lies fallen: not re-armed (IDLE, or a new trip on the rails)
+        r = d.cli("reset")
+        assert r.returncode == 0, r.stderr
+        assert "cleared" in r.stdout
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            assert d.status()["state"] != "RUNNING"
+            time.sleep(0.05)
+        # a person stands it back upright (sim-only test aid), then resets: re-armed through
+        # the capture window
+        assert d.ask("sim_upright")["ok"]
+        if d.status()["state"] == "FAULT":
+            assert d.cli("reset").returncode == 0
+        st = d.wait_state("RUNNING", 15)
+        assert st["cycle"]["arms"] == 2
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+    assert_stopped_at_null(d, "SIGTERM")
+
+
+def test_exit_on_fault_exits_nonzero_at_null(tmp_path):
+    with DaemonProc(tmp_path, "limits.stroke=0.06", "daemon.exit_on_fault=true", *RELAXED) as d:
+        d.wait_socket()
+        d.wait_state("RUNNING", 20)
+        assert d.ask("flick", dw=2.0)["ok"]
+        assert d.wait(30) == 1
+    ev = d.event("stopped")
+    assert ev["exit_code"] == 1 and "exit_on_fault" in ev["reason"]
+    assert ev["valve_v"] == NULL_V and ev["sim_valve_v"] == NULL_V
+    assert len(list(d.frdir.glob("trip-*.csv"))) == 1
+
+
+def test_record_streams_the_simulate_csv_format_and_plot_reads_it(tmp_path):
+    with DaemonProc(tmp_path, *RELAXED) as d:
+        d.wait_socket()
+        d.wait_state("RUNNING", 20)
+        out = tmp_path / "run.csv"
+        r = d.cli("record", "--duration", "1.5", "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        assert "recorded 300 samples" in r.stdout
+        data = read_csv(out)
+        assert list(data) == list(COLUMNS)  # the header simulate --out writes
+        t = data["t_s"]
+        assert len(t) == 300 and bool((np.diff(t) > 0).all())
+        assert (data["state"] == STATE_CODES["RUNNING"]).all()
+        assert abs(data["valve_v"] - NULL_V).max() < 5.0
+        png = tmp_path / "fig.png"
+        p = pendctl("plot", str(out), "-o", str(png))
+        assert p.returncode == 0, p.stderr
+        assert png.stat().st_size > 1000
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+
+
+# ---------------------------------------------------------------------------- sd_notify
+class NotifyListener:
+    """A real AF_UNIX datagram socket standing in for systemd's notify socket."""
+
+    def __init__(self, address: str):
+        self.address = address
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("\0" + address[1:] if address.startswith("@") else address)
+        self.sock.settimeout(0.05)
+        self.messages: list[tuple[float, str]] = []
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            self.messages.append((time.monotonic(), data.decode()))
+
+    def times(self, key: str) -> list[float]:
+        return [t for t, m in self.messages if key in m.split("\n")]
+
+    def first(self, prefix: str) -> str | None:
+        for _, m in self.messages:
+            for line in m.split("\n"):
+                if line.startswith(prefix):
+                    return line
+        return None
+
+
+@pytest.mark.parametrize("abstract", [False, True], ids=["path", "abstract"])
+def test_sd_notify_ready_watchdog_pace_stall_and_stopping(tmp_path, abstract):
+    addr = f"@pendctl-test-{os.getpid()}-{time.monotonic_ns()}" if abstract else str(tmp_path / "notify")
+    lis = NotifyListener(addr)
+    env = {**os.environ, "NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "400000"}  # ping every 0.2 s
+    env.pop("WATCHDOG_PID", None)
+    with DaemonProc(tmp_path, *RELAXED, env=env) as d:
+        end = time.monotonic() + 30
+        while not lis.times("READY=1") and time.monotonic() < end:
+            lis.pump(0.1)
+        assert lis.times("READY=1"), lis.messages
+        assert lis.first("MAINPID=") == f"MAINPID={d.p.pid}"
+        lis.pump(3.0)
+        t_ready = lis.times("READY=1")[0]
+        pings = [t for t in lis.times("WATCHDOG=1") if t > t_ready + 0.5]
+        # 2.5 s at one ping per 0.2 s is about 12; generous bounds for a VM that stalls
+        assert 5 <= len(pings) <= 20, pings
+        # the loop stalls (SIGSTOP): no WATCHDOG until it runs again
+        os.kill(d.p.pid, signal.SIGSTOP)
+        try:
+            t_stop = time.monotonic()
+            lis.pump(1.5)
+        finally:
+            os.kill(d.p.pid, signal.SIGCONT)
+        during = [t for t in lis.times("WATCHDOG=1") if t_stop + 0.1 < t < t_stop + 1.5]
+        assert during == [], "WATCHDOG=1 sent while the loop was stopped"
+        lis.pump(1.5)
+        assert [t for t in lis.times("WATCHDOG=1") if t > t_stop + 1.5], "no WATCHDOG after SIGCONT"
+        assert lis.first("STATUS=") is not None
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+        lis.pump(0.3)
+    assert lis.times("STOPPING=1"), lis.messages[-5:]
+    assert d.event("stopped")["valve_v"] == NULL_V
+    lis.sock.close()
+
+
+# ---------------------------------------------------------------------------- flick on hardware
+HARDWARE_STANDIN = r"""
+import sys
+from drivers.sim.backend import SimBackend
+from pendctl.config import load_config
+from pendctl.daemon.supervisor import Daemon
+
+
+class NotSimulated(SimBackend):
+    # the simulated rig behind a backend that says it is real hardware: the daemon
+    # must treat it as it treats the card
+    name = "pcl812-standin"
+    simulated = False
+
+
+lc = load_config(sys.argv[1], [a for a in sys.argv[2:] if a != "--set"])
+sys.exit(Daemon(lc, backend=NotSimulated(lc.config)).run())
+"""
+
+
+def test_flick_on_a_non_simulated_backend_is_refused_with_one_line(tmp_path):
+    argv = [sys.executable, "-c", HARDWARE_STANDIN, str(CONFIG)]  # DaemonProc adds the --set pairs
+    with DaemonProc(tmp_path, argv=argv) as d:
+        d.wait_socket()
+        r = d.cli("flick", "0.5")
+        assert r.returncode == 2
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "simulated rig" in lines[0] and "pcl812-standin" in lines[0], r.stderr
+        assert d.ask("sim_upright")["ok"] is False
+        assert d.status()["backend"]["simulated"] is False
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
+
+
+def test_realtime_required_but_refused_is_one_line_exit_2_at_null(tmp_path):
+    cpu = (os.cpu_count() or 1) + 7  # a CPU that does not exist: affinity is refused
+    with DaemonProc(tmp_path, f"daemon.realtime.cpu={cpu}", "daemon.realtime.required=true") as d:
+        assert d.wait(60) == 2
+        err = d.stderr().strip().splitlines()
+    assert err[-1].startswith("pendctl: real-time required") and "affinity" in err[-1], err[-3:]
+    assert "Traceback" not in d.stderr()
+    refused = [e for e in d.events() if e.get("event") == "realtime" and e.get("applied") is False]
+    assert refused and refused[0]["step"] == "affinity"
+    assert not os.path.exists(d.sock)
+
+
+def test_math_is_finite_in_status(tmp_path):
+    """Status JSON is strict JSON (no NaN), even before the first cycle has run."""
+    with DaemonProc(tmp_path, *RELAXED) as d:
+        d.wait_socket()
+        with Client(d.sock) as c:
+            c.send("status")
+            assert c.sock is not None
+            raw = b""
+            while not raw.endswith(b"\n"):
+                raw += c.sock.recv(65536)
+        json.loads(raw, parse_constant=lambda s: pytest.fail(f"non-JSON constant {s}"))
+        assert math.isfinite(json.loads(raw)["uptime_s"])
+        d.p.send_signal(signal.SIGTERM)
+        assert d.wait(30) == 0
