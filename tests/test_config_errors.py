@@ -141,3 +141,9 @@ def test_yaml_exponents_without_a_dot_are_numbers(tmp_path):
     path = tmp_path / "e.yaml"
     path.write_text(replaced("  K: 1.1e5 ", "  K: 11e4 "))
     assert load_config(path).config.plant.K == 1.1e5
+
+
+@pytest.mark.parametrize("name", ["pendulum.yaml", "long-pendulum.yaml", "lab.yaml", "bridge.yaml"])
+def test_shipped_configs_validate(name):
+    out = run_check(CONFIG.parent / name)
+    assert out.returncode == 0, out.stderr
