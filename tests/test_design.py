@@ -50,6 +50,16 @@ def test_zoh_discretisation_is_the_matrix_exponential(cfg):
     np.testing.assert_allclose(r.Bd, E[:5, 5:], rtol=1e-9, atol=1e-12)
 
 
+def test_discretisation_agrees_with_scipy_signal_cont2discrete(cfg):
+    import scipy.signal
+
+    r = design(cfg)
+    T = 1.0 / r.rate_hz
+    Ad, Bd, *_ = scipy.signal.cont2discrete((r.A, r.B, r.C, np.zeros((3, 1))), T, "zoh")
+    np.testing.assert_allclose(r.Ad, Ad, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(r.Bd, Bd, rtol=1e-12, atol=1e-14)
+
+
 def test_the_pair_is_controllable(cfg):
     r = design(cfg)
     assert r.controllable["rank"] == 5 and r.controllable["controllable"]

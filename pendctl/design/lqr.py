@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from pendctl.config import GAIN_UNITS, STATE_NAMES, Config
 from pendctl.model import PlantParams, linearise
@@ -61,10 +60,17 @@ def continuous_lqr(A, B, Q, R) -> tuple[np.ndarray, np.ndarray]:
 
 
 def discretise(A, B, T: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation at period T (the D/A holds the command)."""
-    n = A.shape[0]
-    Ad, Bd, *_ = scipy.signal.cont2discrete((A, B, np.eye(n), np.zeros((n, 1))), T, "zoh")
-    return Ad, Bd
+    """Zero-order-hold discretisation at period T (the D/A holds the command).
+
+    The matrix exponential of [[A, B], [0, 0]] T, exactly what
+    ``scipy.signal.cont2discrete(..., "zoh")`` computes (a test checks they agree);
+    importing scipy.signal costs the daemon about 50 MB of resident memory.
+    """
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = scipy.linalg.expm(M * T)
+    return E[:n, :n], E[:n, n:]
 
 
 def discrete_lqr(Ad, Bd, Q, R) -> tuple[np.ndarray, np.ndarray]:
