@@ -100,18 +100,20 @@ def test_command_is_clamped_to_the_valve_range():
 def test_stick_friction_holds_below_breakaway_and_slides_above():
     p = PlantParams.from_config(load("plant.friction.coulomb=5", "plant.friction.static=8",
                                      "plant.m2=1e-6"))  # a negligible pendulum
-    # a force below breakaway: dp such that dp*A = 6 N < Fs = 8 N
+    # a force below breakaway: dp with dp*A = 6 N < Fs = 8 N, held by the matching command
+    def held(force):
+        dp = force / p.A
+        return dp, p.null_voltage + dp / p.K  # K u = dp: the valve lag keeps dp constant
+
     plant = Plant(p)
-    plant.set_state((0, 0, 0, 0, 6.0 / p.A))
-    plant.gain = 0.0  # hold dp (no valve dynamics) to apply a constant force
-    plant._tau_inv = 0.0
-    plant.advance(0.5, 5.0)
+    dp, volts = held(6.0)
+    plant.set_state((0, 0, 0, 0, dp))
+    plant.advance(0.5, volts)
     assert abs(plant.q1) < 1e-4  # stuck: moved only the bristle deflection
     plant2 = Plant(p)
-    plant2.set_state((0, 0, 0, 0, 12.0 / p.A))  # 12 N > 8 N breakaway
-    plant2.gain = 0.0
-    plant2._tau_inv = 0.0
-    plant2.advance(0.5, 5.0)
+    dp, volts = held(12.0)  # 12 N > 8 N breakaway
+    plant2.set_state((0, 0, 0, 0, dp))
+    plant2.advance(0.5, volts)
     assert plant2.q1 > 1e-3  # it slides
     # terminal velocity where F = Fc + b v
     assert plant2.v1 == pytest.approx((12.0 - 5.0) / p.b, rel=0.02)

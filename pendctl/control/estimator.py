@@ -114,14 +114,21 @@ def kalman_gain(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, cfg: EstimatorCon
 
 
 class KalmanEstimator:
-    """Predictor-corrector with a fixed gain; 5x5 products in plain floats."""
+    """Current-estimator form with a fixed gain, folded into one affine map per cycle.
 
-    __slots__ = ("_ad", "_bd", "_m", "x")
+    x[k] = (I - M C)(Ad x[k-1] + Bd u[k-1]) + M y[k]: each row of the map holds
+    the 5 state, 1 input and 3 measurement coefficients, in plain floats.
+    """
+
+    __slots__ = ("_rows", "x")
 
     def __init__(self, Ad: np.ndarray, Bd: np.ndarray, M: np.ndarray):
-        self._ad = tuple(tuple(float(v) for v in row) for row in Ad)
-        self._bd = tuple(float(v) for v in Bd.ravel())
-        self._m = tuple(tuple(float(v) for v in row) for row in M)
+        n = Ad.shape[0]
+        C = np.zeros((3, n))
+        C[0, 0] = C[1, 2] = C[2, 4] = 1.0
+        IMC = np.eye(n) - M @ C
+        F, G = IMC @ Ad, IMC @ Bd
+        self._rows = tuple(tuple(float(v) for v in (*F[i], G[i, 0], *M[i])) for i in range(n))
         self.x = [0.0] * 5
 
     def prime(self, q1: float, q2: float, dp: float) -> None:
@@ -129,15 +136,8 @@ class KalmanEstimator:
         x[0], x[1], x[2], x[3], x[4] = q1, 0.0, q2, 0.0, dp
 
     def update(self, q1: float, q2: float, dp: float, u_prev: float) -> list[float]:
-        # predict from the last corrected estimate and the command actually applied
-        x, ad, bd, m = self.x, self._ad, self._bd, self._m
+        x = self.x
         x0, x1, x2, x3, x4 = x
-        p = [r[0] * x0 + r[1] * x1 + r[2] * x2 + r[3] * x3 + r[4] * x4 + b * u_prev
-             for r, b in zip(ad, bd, strict=True)]
-        e0, e1, e2 = q1 - p[0], q2 - p[2], dp - p[4]
-        x[0] = p[0] + m[0][0] * e0 + m[0][1] * e1 + m[0][2] * e2
-        x[1] = p[1] + m[1][0] * e0 + m[1][1] * e1 + m[1][2] * e2
-        x[2] = p[2] + m[2][0] * e0 + m[2][1] * e1 + m[2][2] * e2
-        x[3] = p[3] + m[3][0] * e0 + m[3][1] * e1 + m[3][2] * e2
-        x[4] = p[4] + m[4][0] * e0 + m[4][1] * e1 + m[4][2] * e2
+        x[:] = [r[0] * x0 + r[1] * x1 + r[2] * x2 + r[3] * x3 + r[4] * x4 + r[5] * u_prev
+                + r[6] * q1 + r[7] * q2 + r[8] * dp for r in self._rows]
         return x

@@ -28,7 +28,7 @@ class Plant:
     __slots__ = (
         "_b",
         "_beta",
-        "_det_m11",
+        "_deriv",
         "_fa",
         "_fk",
         "_grav",
@@ -83,6 +83,7 @@ class Plant:
             # bristle damping is a real pole at -beta/m; keep it well inside RK4's region
             step = min(step, 0.5 * self._m11 / max(f.damping, 1e-12))
         self._max_step = step
+        self._deriv = self._make_derivative()
         self.t = 0.0
         self.q1 = self.v1 = self.q2 = self.w2 = self.dp = self.z = 0.0
 
@@ -120,17 +121,36 @@ class Plant:
         self, q2: float, v1: float, w2: float, dp: float, z: float, u: float
     ) -> tuple[float, float, float, float, float, float]:
         """d/dt of [q1, q1', q2, q2', dp, z] for valve input u = V - null (already clamped)."""
-        ff, zdot = self.friction_force(v1, z) if self.friction_on else (0.0, 0.0)
-        s = math.sin(q2)
-        c = math.cos(q2)
-        m12 = -self._m2l * c
-        f1 = dp * self.area - self._b * v1 - self._m2l * w2 * w2 * s - ff
-        f2 = self._grav * s
-        det = self._m11 * self._m22 - m12 * m12
-        a1 = (self._m22 * f1 - m12 * f2) / det
-        a2 = (self._m11 * f2 - m12 * f1) / det
-        dpdot = (self.gain * u - dp) * self._tau_inv
-        return v1, a1, w2, a2, dpdot, zdot
+        return self._deriv(q2, v1, w2, dp, z, u)
+
+    def _make_derivative(self):
+        """The right-hand side as a closure over constants: cell reads beat attribute reads,
+        and the friction-free plant skips the friction model entirely."""
+        m11, m22, m2l, grav, b = self._m11, self._m22, self._m2l, self._grav, self._b
+        area, gain, tau_inv = self.area, self.gain, self._tau_inv
+        sin, cos = math.sin, math.cos
+        friction = self.friction_force
+
+        if self.friction_on:
+            def deriv(q2, v1, w2, dp, z, u):
+                ff, zdot = friction(v1, z)
+                s = sin(q2)
+                m12 = -m2l * cos(q2)
+                f1 = dp * area - b * v1 - m2l * w2 * w2 * s - ff
+                f2 = grav * s
+                det = m11 * m22 - m12 * m12
+                return (v1, (m22 * f1 - m12 * f2) / det, w2, (m11 * f2 - m12 * f1) / det,
+                        (gain * u - dp) * tau_inv, zdot)
+        else:
+            def deriv(q2, v1, w2, dp, z, u):
+                s = sin(q2)
+                m12 = -m2l * cos(q2)
+                f1 = dp * area - b * v1 - m2l * w2 * w2 * s
+                f2 = grav * s
+                det = m11 * m22 - m12 * m12
+                return (v1, (m22 * f1 - m12 * f2) / det, w2, (m11 * f2 - m12 * f1) / det,
+                        (gain * u - dp) * tau_inv, 0.0)
+        return deriv
 
     # ------------------------------------------------------------------ integration
     def valve_input(self, volts: float) -> float:
@@ -150,7 +170,7 @@ class Plant:
         self.t += duration
 
     def _rk4(self, h: float, u: float) -> None:
-        f = self.derivative
+        f = self._deriv
         q1, v1, q2, w2, dp, z = self.q1, self.v1, self.q2, self.w2, self.dp, self.z
         hh = 0.5 * h
         k1 = f(q2, v1, w2, dp, z, u)
