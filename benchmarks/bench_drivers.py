@@ -2,7 +2,9 @@
 
     python3 benchmarks/bench_drivers.py [--cycles N]
 
-One cycle = four A/D reads + one D/A write, the way the control loop does it:
+One cycle = four A/D reads + one D/A write, the way the control loop does it
+(compound bridge ops: one per conversion, one for the D/A write); first the bytes
+a cycle costs and their wire time at 115200 baud and at the default baud rate;
 - through the serial bridge to `pendctl simdaq` (a separate process) over a pty,
   beside a bare pty echo round trip of the same frame sizes (separate process too);
 - the register-level driver on the in-process emulator (the Python cost of the ops);
@@ -25,10 +27,11 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.factory import make_backend  # noqa: E402
 from drivers.pcl812.card import Pcl812Card  # noqa: E402
-from drivers.pcl812.protocol import REQUEST, encode_frame, encode_ops, encode_reply  # noqa: E402
+from drivers.pcl812.portio import POLL, READ  # noqa: E402
+from drivers.pcl812.protocol import reply_bytes, request_bytes, wire_time_s  # noqa: E402
 from drivers.sim.backend import SimBackend  # noqa: E402
 from drivers.sim.emulator import Pcl812Emulator  # noqa: E402
-from pendctl.config import load_config  # noqa: E402
+from pendctl.config import Pcl812Config, load_config  # noqa: E402
 
 ECHO = r"""
 import os, select, sys, tty
@@ -113,10 +116,19 @@ def main() -> None:
 
     # frame sizes of a steady-state cycle, for a like-for-like echo baseline
     card = Pcl812Card(cfg, Pcl812Emulator(cfg))
-    card.ad_ops(3)  # steady state: mode set, last channel 3
-    ops = [op for ch in card.channels for op in card.ad_ops(ch)]
-    req = len(encode_frame(REQUEST, 1, encode_ops(ops))) + len(encode_frame(2, 2, encode_ops(card.da_ops(0))))
-    rep = len(encode_reply(1, 0, [0] * 12)) + len(encode_reply(2, 0, []))
+    req, rep = card.cycle_bytes()
+    card.ad_ops(card.channels[-1])  # steady state of the generic register ops: mode set, last channel
+    gops = [op for ch in card.channels for op in card.ad_ops(ch)]
+    greq = request_bytes(gops) + request_bytes(card.da_ops(0))
+    grep = reply_bytes(sum(op[0] in (POLL, READ) for op in gops)) + reply_bytes(0)
+    period = 1.0 / cfg.controller.rate_hz
+    print(f"\nbytes per cycle (compound ops): {req} out, {rep} back; the generic register ops "
+          f"were {greq} out, {grep} back")
+    for baud in sorted({115200, Pcl812Config().baudrate, cfg.backend.pcl812.baudrate}):
+        t = wire_time_s(req + rep, baud)
+        print(f"  wire time at {baud:>7} baud 8N1: {t * 1e3:5.2f} ms per cycle ({t / period:5.1%} of the "
+              f"{period * 1e3:g} ms period; generic ops {wire_time_s(greq + grep, baud) * 1e3:5.2f} ms)")
+    print(f"  baud needed for half the period: {card.link_budget(115200)['baud_needed']}")
     print(f"\nserial bridge over a pty to `pendctl simdaq` (separate process, realtime rig); "
           f"frames per cycle: {req} bytes out, {rep} bytes back")
     echo = bench_pty_echo(n, req, rep)
@@ -129,13 +141,17 @@ def main() -> None:
                                                     "backend.pcl812.link_timeout_s=0.5"]).config)
         be.cfg = cfg
         be.open()
-        rt0 = be.stats()["round_trips"]
+        s0 = be.stats()
         ts = cycle_times(be, n)
         s = be.stats()
-        per = (s["round_trips"] - rt0) / (n + 200)
+        per = (s["round_trips"] - s0["round_trips"]) / (n + 200)
+        bout = (s["bytes_out"] - s0["bytes_out"]) / (n + 200)
+        bin_ = (s["bytes_in"] - s0["bytes_in"]) / (n + 200)
         line("pcl812 via serial bridge -> simdaq", ts, base,
-             f"\n  {'':<50} blocking round trips per cycle: {per:.3f}; corrupt {s['corrupt']}, "
-             f"late {s['late']}, timeouts {s['timeouts']}, acks missing {s['acks_missing']}")
+             f"\n  {'':<50} blocking round trips per cycle: {per:.3f}; bytes per cycle measured: "
+             f"{bout:.1f} out, {bin_:.1f} back\n  {'':<50} corrupt {s['corrupt']}, "
+             f"late {s['late']}, timeouts {s['timeouts']}, acks missing {s['acks_missing']}; "
+             f"link check: {s['link_check']}")
         be.close()
     finally:
         proc.terminate()
@@ -166,8 +182,8 @@ def main() -> None:
     line("pcl812 register level on the in-process emulator", cycle_times(card, n), b2)
     print("\ntargets: serial bridge median <= 250 us with one round trip per cycle; direct sim <= 20 us")
     print(f"note: at {cfg.backend.pcl812.baudrate} baud a real UART needs "
-          f"{(req + rep) * 10 / cfg.backend.pcl812.baudrate * 1e3:.1f} ms per cycle for these bytes "
-          "(a pty or USB CDC link ignores the baud rate)")
+          f"{wire_time_s(req + rep, cfg.backend.pcl812.baudrate) * 1e3:.2f} ms per cycle for these bytes "
+          "(a pty or USB CDC link ignores the baud rate; the figures above are the pty's)")
 
 
 if __name__ == "__main__":

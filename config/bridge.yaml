@@ -142,7 +142,9 @@ backend:
     base_address: 0x220  # I/O base of the card
     transport: serial    # devport (/dev/port, needs CAP_SYS_RAWIO) | serial (a bridge)
     device: /dev/ttyUSB0 # the bridge tty; for simdaq: --set backend.pcl812.device=/dev/pts/N
-    baudrate: 115200
+    baudrate: 921600     # the bridge's UART rate, 8N1 (a pty ignores it)
+    check_baud: auto     # refuse a baudrate too slow for a cycle in half the period: true | false |
+                         # auto (true unless the device is a pty or USB CDC-ACM, which ignore baud)
     link_timeout_s: 0.02 # reply deadline for one bridge round trip [s]
     adc_gain_code: 0     # 0..4: full scale / 2**code
     dac_channel: 1       # D/A channel wired to the valve (1 or 2)

@@ -35,6 +35,12 @@ class PermissionRefused(DriverError, UserError):
     reason = "permission_refused"
 
 
+class LinkTooSlow(DriverError, UserError):
+    """The serial bridge's baud rate cannot carry a control cycle's frames in time."""
+
+    reason = "link_too_slow"
+
+
 class ConversionTimeout(DriverError):
     reason = "conversion_timeout"
 

@@ -294,7 +294,15 @@ class Pcl812Config(Section):
     base_address: Annotated[int, Field(ge=0, le=0xFFF0)] = 0x220
     transport: Literal["devport", "serial"] = "devport"
     device: str = "/dev/port"  # /dev/port, or the serial bridge's tty
-    baudrate: Annotated[int, Field(gt=0)] = 115200
+    # serial bridge UART rate (8N1); 921600 is the highest rate common to FTDI/CP210x/CH340
+    # USB-serial chips and to most microcontroller UARTs (on a 16 MHz AVR use 1000000). A cycle
+    # (39 bytes out, 32 back) takes 0.77 ms at 921600; at 115200 it would take 6.2 ms
+    baudrate: Annotated[int, Field(gt=0)] = 921600
+    # refuse to open a serial bridge whose baudrate cannot carry a cycle in half the control
+    # period: true, false, or auto (true unless the device is a pseudo-terminal or a USB CDC-ACM
+    # device, whose baud rate is not the link's speed; a CDC bridge that forwards to a real UART
+    # at this baudrate wants true)
+    check_baud: bool | Literal["auto"] = "auto"
     link_timeout_s: PosFloat = 0.02  # reply deadline for one bridge round trip [s]
     adc_gain_code: Annotated[int, Field(ge=0, le=4)] = 0  # 0..4 divides full scale by 2**code
     dac_channel: Annotated[int, Field(ge=1, le=2)] = 1  # D/A channel wired to the valve

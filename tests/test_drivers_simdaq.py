@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers.base import ConversionTimeout, LinkTimeout
+from drivers.base import ConversionTimeout, LinkTimeout, LinkTooSlow
 from drivers.factory import make_backend
 from pendctl.cli.main import main
 from pendctl.config import load_config
@@ -165,6 +165,20 @@ def test_dac_holds_after_a_kill_and_pendctl_safe_nulls_it(simdaq):
     r = run_cli(*args)
     assert r.returncode == 0, r.stderr
     assert "valve at null" in r.stdout
+    assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.003)
+
+
+def test_safe_works_over_a_link_too_slow_for_the_loop(simdaq):
+    sd = simdaq()
+    slow = sd.overrides("backend.pcl812.baudrate=9600", "backend.pcl812.check_baud=true")
+    be = make_backend(load_config(BRIDGE, slow).config)
+    with pytest.raises(LinkTooSlow):
+        be.open()  # the loop refuses a 9600 baud link ...
+    args = ["safe", "--config", str(BRIDGE)]
+    for o in slow:
+        args += ["--set", o]
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stderr  # ... but the null still goes through
     assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.003)
 
 

@@ -13,6 +13,11 @@ bridge answers in order), so a cycle costs exactly one blocking round trip.
 A posted write whose acknowledgement never comes is reported by that next
 ``run`` as FrameCorrupt (the D/A may hold the previous command).
 
+The card sends its cycle as compound ops (one per conversion, one for the D/A
+write: :mod:`drivers.pcl812.protocol`), so a cycle is a few dozen bytes;
+:meth:`ignores_baud` tells a pseudo-terminal or a USB CDC-ACM device (whose baud
+rate is not the link's speed) from a UART, for the card's baud-rate check.
+
 Errors: no reply by the deadline -> LinkTimeout; a reply cut short by the
 deadline, a CRC error, a wrong sequence number -> FrameCorrupt (all counted;
 the runner trips on a run of them); the port gone or an I/O error -> LinkLost;
@@ -26,6 +31,7 @@ import errno
 import math
 import os
 import select
+import stat
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -47,12 +53,15 @@ from drivers.pcl812.protocol import (
 
 _POLLIN = select.POLLIN
 _POLLBAD = select.POLLHUP | select.POLLERR | select.POLLNVAL
+# character-device majors whose baud rate setting does not pace the bytes (Linux devices.txt)
+_PTY_MAJORS = frozenset((3, *range(136, 144)))  # BSD and Unix98 pty slaves
+_CDC_ACM_MAJOR = 166  # /dev/ttyACM*: USB CDC-ACM, full-speed USB whatever the baud
 
 
 class SerialBridge:
     name = "serial"
 
-    def __init__(self, device: str, baudrate: int = 115200, timeout_s: float = 0.02,
+    def __init__(self, device: str, baudrate: int = 921600, timeout_s: float = 0.02,
                  max_posted: int = 4):
         self.device = device
         self.baudrate = baudrate
@@ -69,6 +78,7 @@ class SerialBridge:
         self.frames_sent = self.frames_received = self.round_trips = self.posted = 0
         self.acks = self.acks_missing = self.corrupt = self.short = self.late = 0
         self.out_of_sequence = self.timeouts = self.lost = 0
+        self.bytes_out = self.bytes_in = 0
         self.max_wait_s = 0.0
 
     # ----------------------------------------------------------------- life cycle
@@ -104,6 +114,21 @@ class SerialBridge:
         # a fresh session starts at a random sequence number: a reply still in flight to an
         # earlier session (its sender killed mid-request) cannot pass for one of ours
         self._seq = int.from_bytes(os.urandom(2), "little")
+
+    def ignores_baud(self) -> str | None:
+        """Why the baud rate does not pace this device's bytes (None: a UART, it does)."""
+        try:
+            st = os.fstat(self._fd) if self._fd >= 0 else os.stat(self.device)
+        except OSError:
+            return None
+        if not stat.S_ISCHR(st.st_mode):
+            return None
+        major = os.major(st.st_rdev)
+        if major in _PTY_MAJORS:
+            return "a pseudo-terminal ignores the baud rate"
+        if major == _CDC_ACM_MAJOR:
+            return "a USB CDC-ACM device ignores the baud rate"
+        return None
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -174,6 +199,7 @@ class SerialBridge:
             except OSError as exc:
                 raise self._lost(f"write failed ({exc.strerror})") from None
             view = view[n:]
+            self.bytes_out += n
             if view:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -201,6 +227,7 @@ class SerialBridge:
             raise self._lost(f"read failed ({exc.strerror})") from None
         if not data:
             raise self._lost("end of file (the other side closed)")
+        self.bytes_in += len(data)
         self._reader.feed(data)
 
     def _abandon(self, seq: int | None) -> None:
@@ -281,4 +308,5 @@ class SerialBridge:
                 "corrupt": self.corrupt, "short": self.short, "late": self.late,
                 "out_of_sequence": self.out_of_sequence, "timeouts": self.timeouts,
                 "link_lost": self.lost, "bytes_skipped": self._reader.skipped,
+                "bytes_out": self.bytes_out, "bytes_in": self.bytes_in, "baudrate": self.baudrate,
                 "max_wait_ms": round(self.max_wait_s * 1e3, 3)}

@@ -9,6 +9,22 @@ A batch is a sequence of ops, each a 4-tuple ``(kind, port, a, b)``:
                                  POLL_TIMEOUT (-1); the rest of the batch is skipped
     (DELAY, 0, microseconds, 0)  a busy wait (the multiplexer settle)
 
+Two compound ops carry a whole register sequence in one op, so that a serial
+bridge frame stays small; every executor expands them into exactly the register
+accesses the generic ops would make (:func:`execute`):
+
+    (CONVERT, base, sel, tries)  one software-triggered A/D conversion, Comedi's order:
+                                 [mode <- 1] [mux <- ch, gain <- g, settle] clear <- 0,
+                                 trigger <- 0xff, poll base+5 until DRDY (bit 4) is 0 at
+                                 most ``tries`` times, high = inb(base+5), low = inb(base+4)
+                                 -> one result: the 12-bit code | min(polls, 14) << 12, or
+                                 POLL_TIMEOUT and the rest of the batch is skipped.
+                                 ``sel`` (see :func:`convert`): bits 3..0 channel, 6..4 gain
+                                 code, bit 7 write mux and gain, bit 8 write mode first,
+                                 bits 24..9 the settle in microseconds.
+    (DAC, base, channel, code)   D/A ``channel`` (1, 2) <- 12-bit ``code``: low byte, then
+                                 the high nibble (the output changes on the high write).
+
 ``run(ops)`` executes a batch and returns the results of its READ and POLL ops in
 order. ``post(ops)`` may return before the batch has executed (the serial bridge
 sends it without waiting); it is executed before any later batch, and a failure
@@ -27,9 +43,18 @@ from typing import Any, Protocol, runtime_checkable
 
 from drivers.base import DeviceMissing, DriverError, PermissionRefused
 
-WRITE, READ, POLL, DELAY = 1, 2, 3, 4
+WRITE, READ, POLL, DELAY, CONVERT, DAC = 1, 2, 3, 4, 5, 6
 POLL_TIMEOUT = -1
 Op = tuple[int, int, int, int]
+
+# PCL-812PG register offsets from the base address (HARDWARE.md), for the compound ops
+AD_LO, AD_HI, CLEAR, GAIN, MUX, MODE, TRIGGER = 4, 5, 8, 9, 10, 11, 12
+DA_LO = {1: 4, 2: 6}
+DA_HI = {1: 5, 2: 7}
+DRDY = 0x10  # offset 5 bit 4: 1 = busy, 0 = conversion done
+MODE_SOFT_TRIGGER = 1
+SEL_SELECT, SEL_MODE, SETTLE_SHIFT = 0x80, 0x100, 9
+CONVERT_POLLS_MAX = 14  # the poll count a CONVERT result carries saturates here (0xffff stays free)
 
 
 def w(port: int, value: int) -> Op:
@@ -46,6 +71,25 @@ def poll(port: int, mask: int, tries: int) -> Op:
 
 def delay(us: float) -> Op:
     return (DELAY, 0, max(0, min(0xFFFF, int(us + 0.999))), 0)
+
+
+def convert(base: int, channel: int, gain: int, tries: int, settle_us: float = 0.0,
+            mode: bool = False, select: bool = True) -> Op:
+    """One conversion of ``channel`` at gain code ``gain``, at most ``tries`` DRDY polls.
+
+    ``mode``: write the software-trigger mode first; ``select``: write the multiplexer
+    and the gain, then settle ``settle_us`` (rounded up, as :func:`delay`).
+    """
+    sel = (channel & 0x0F) | (gain & 0x07) << 4
+    if select:
+        sel |= SEL_SELECT | delay(settle_us)[2] << SETTLE_SHIFT
+    if mode:
+        sel |= SEL_MODE
+    return (CONVERT, base, sel, max(1, min(0xFFFF, tries)))
+
+
+def dac(base: int, channel: int, code: int) -> Op:
+    return (DAC, base, 1 if channel == 1 else 2, code & 0x0FFF)
 
 
 @runtime_checkable
@@ -89,6 +133,32 @@ def execute(inb: Callable[[int], int], outb: Callable[[int, int], None], ops: Se
             else:
                 out.append(POLL_TIMEOUT)
                 return out  # the card never became ready: the rest is meaningless
+        elif kind == CONVERT:
+            if a & SEL_MODE:
+                outb(port + MODE, MODE_SOFT_TRIGGER)
+            if a & SEL_SELECT:
+                outb(port + MUX, a & 0x0F)
+                outb(port + GAIN, (a >> 4) & 0x07)
+                settle = a >> SETTLE_SHIFT
+                if settle:
+                    wait_us(settle)
+            outb(port + CLEAR, 0)
+            outb(port + TRIGGER, 0xFF)
+            hi_port = port + AD_HI
+            polls = 0
+            while polls < b:
+                polls += 1
+                if not inb(hi_port) & DRDY:
+                    break
+            else:
+                out.append(POLL_TIMEOUT)
+                return out  # as POLL: the card never became ready
+            hi = inb(hi_port)
+            lo = inb(port + AD_LO)
+            out.append(((hi & 0x0F) << 8 | lo) | min(polls, CONVERT_POLLS_MAX) << 12)
+        elif kind == DAC:
+            outb(port + DA_LO[a], b & 0xFF)
+            outb(port + DA_HI[a], (b >> 8) & 0x0F)
         elif kind == DELAY:
             wait_us(a)
         else:

@@ -15,8 +15,19 @@ Request payload, ops one after another (kind byte first):
     0x02 read   port u16
     0x03 poll   port u16, mask u8, tries u16     (until inb & mask == 0)
     0x04 delay  microseconds u16
+    0x05 convert base u16, tries u16, settle_us u16, count u8, then count x sel u8
+                 count bits 6..0 = n (1..127) conversions, bit 7 = write mode <- 1 before the
+                 first; sel bits 3..0 channel, 6..4 gain code, bit 7 = write mux and gain and
+                 settle first. The bridge expands each into Comedi's register sequence
+                 (drivers.pcl812.portio.execute): the card sees exactly the generic ops' accesses.
+    0x06 dac    base u16, value u16: bits 11..0 code, bit 12 = channel 2 (else 1); low byte
+                 then high nibble
 Reply payload: status u8 (0 ok, 1 a poll timed out and the batch stopped there,
-2 bad request), then one u16 per READ/POLL result (a poll's 0xffff = timed out).
+2 bad request), then one u16 per READ/POLL/CONVERT result (0xffff = a poll timed out;
+a conversion's result is its 12-bit code | min(DRDY polls, 14) << 12).
+
+A steady-state cycle (4 conversions, 1 posted D/A write) is 39 bytes out and 32 back
+(:meth:`drivers.pcl812.card.Pcl812Card.cycle_bytes`); at 8N1 that is 0.77 ms at 921600 baud, 6.2 ms at 115200.
 
 Anything that fails these checks is :class:`drivers.base.FrameCorrupt`.
 """
@@ -28,7 +39,19 @@ from binascii import crc32
 from collections.abc import Sequence
 
 from drivers.base import FrameCorrupt
-from drivers.pcl812.portio import DELAY, POLL, POLL_TIMEOUT, READ, WRITE, Op
+from drivers.pcl812.portio import (
+    CONVERT,
+    DAC,
+    DELAY,
+    POLL,
+    POLL_TIMEOUT,
+    READ,
+    SEL_MODE,
+    SEL_SELECT,
+    SETTLE_SHIFT,
+    WRITE,
+    Op,
+)
 
 MAGIC = 0xA5
 REQUEST, POSTED, REPLY = 0x01, 0x02, 0x81
@@ -45,6 +68,9 @@ _W = struct.Struct("<BHB")
 _R = struct.Struct("<BH")
 _P = struct.Struct("<BHBH")
 _D = struct.Struct("<BH")
+_C = struct.Struct("<BHHHB")  # convert run header; the sel bytes follow
+_A = struct.Struct("<BHH")  # dac
+RUN_MAX = 0x7F
 
 
 def _hcheck(b: bytes | bytearray, start: int = 0) -> int:
@@ -69,8 +95,31 @@ def encode_ops(ops: Sequence[Op]) -> bytes:
     if hit is not None:
         return hit
     parts = []
-    for kind, port, a, b in key:
-        if kind == WRITE:
+    i, n = 0, len(key)
+    while i < n:
+        kind, port, a, b = key[i]
+        i += 1
+        if kind == CONVERT:
+            # consecutive conversions on one card with one poll bound and one settle: one run
+            settle = a >> SETTLE_SHIFT if a & SEL_SELECT else None
+            sels = [a & 0xFF]
+            while i < n and len(sels) < RUN_MAX:
+                k2, p2, a2, b2 = key[i]
+                if k2 != CONVERT or p2 != port or b2 != b or a2 & SEL_MODE:
+                    break
+                if a2 & SEL_SELECT:
+                    s2 = a2 >> SETTLE_SHIFT
+                    if settle is None:
+                        settle = s2
+                    elif s2 != settle:
+                        break
+                sels.append(a2 & 0xFF)
+                i += 1
+            count = len(sels) | (0x80 if a & SEL_MODE else 0)
+            parts.append(_C.pack(CONVERT, port, min(b, 0xFFFF), settle or 0, count) + bytes(sels))
+        elif kind == DAC:
+            parts.append(_A.pack(DAC, port, (b & 0x0FFF) | (0x1000 if a == 2 else 0)))
+        elif kind == WRITE:
             parts.append(_W.pack(WRITE, port, a & 0xFF))
         elif kind == READ:
             parts.append(_R.pack(READ, port))
@@ -115,6 +164,25 @@ def decode_ops(payload: bytes) -> list[Op]:
                 _, us = _D.unpack_from(payload, i)
                 ops.append((DELAY, 0, us, 0))
                 i += _D.size
+            elif kind == CONVERT:
+                _, port, tries, settle, count = _C.unpack_from(payload, i)
+                i += _C.size
+                m = count & RUN_MAX
+                if m == 0 or i + m > n:
+                    raise FrameCorrupt(f"bad request: convert op at byte {i - _C.size} "
+                                       + ("of no conversions" if m == 0 else "cut short"))
+                first = SEL_MODE if count & 0x80 else 0
+                for sel in payload[i : i + m]:
+                    a = sel | (settle << SETTLE_SHIFT if sel & SEL_SELECT else 0) | first
+                    ops.append((CONVERT, port, a, tries))
+                    first = 0
+                i += m
+            elif kind == DAC:
+                _, port, v = _A.unpack_from(payload, i)
+                if v >> 13:
+                    raise FrameCorrupt(f"bad request: dac op at byte {i}: value 0x{v:04x}")
+                ops.append((DAC, port, 2 if v & 0x1000 else 1, v & 0x0FFF))
+                i += _A.size
             else:
                 raise FrameCorrupt(f"bad request: unknown op kind 0x{kind:02x} at byte {i}")
     except struct.error:
@@ -137,6 +205,21 @@ def decode_reply(payload: bytes) -> tuple[int, list[int]]:
     if status == STATUS_POLL_TIMEOUT and vals and vals[-1] == 0xFFFF:
         vals[-1] = POLL_TIMEOUT
     return status, vals
+
+
+def request_bytes(ops: Sequence[Op]) -> int:
+    """The wire size of the request frame that carries ``ops``."""
+    return OVERHEAD + len(encode_ops(ops))
+
+
+def reply_bytes(results: int) -> int:
+    """The wire size of a reply frame with ``results`` values (a posted write's ack: 0)."""
+    return OVERHEAD + 1 + 2 * results
+
+
+def wire_time_s(nbytes: int, baudrate: float, bits_per_byte: int = 10) -> float:
+    """Seconds ``nbytes`` take on a UART at ``baudrate`` (8N1: start + 8 data + stop = 10 bits)."""
+    return nbytes * bits_per_byte / baudrate
 
 
 def decode_frame(buf: bytes) -> tuple[int, int, bytes]:

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import FrameCorrupt
-from drivers.pcl812.portio import POLL_TIMEOUT, WRITE
+from drivers.pcl812.portio import CONVERT, POLL_TIMEOUT, WRITE
 from drivers.pcl812.protocol import (
     POSTED,
     REQUEST,
@@ -277,7 +277,8 @@ class SimDaq:
         except FrameCorrupt:
             self.bad_requests += 1
             return encode_reply(seq, STATUS_BAD_REQUEST, [])
-        trig = any(k == WRITE and (p - self.emu.base) == TRIGGER_OFFSET for k, p, _, _ in ops)
+        trig = any(k == CONVERT or (k == WRITE and (p - self.emu.base) == TRIGGER_OFFSET)
+                   for k, p, _, _ in ops)
         if trig:
             if self.lockstep:
                 if self._stepped:

@@ -73,7 +73,8 @@ def cmd_safe(args: argparse.Namespace) -> int:
     from drivers.base import DriverError
     from drivers.factory import make_backend
 
-    lc = load_config(args.config, args.overrides)
+    # one frame, no cycle to keep up with: a link too slow for the loop can still carry the null
+    lc = load_config(args.config, [*args.overrides, "backend.pcl812.check_baud=false"])
     cfg = lc.config
     backend = make_backend(cfg)
     try:
