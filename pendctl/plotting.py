@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from pendctl.errors import UserError
@@ -31,7 +29,8 @@ def plot_run(data: dict[str, np.ndarray], path: str, title: str = "",
     for tf, dw in flicks or []:
         for ax in axes:
             ax.axvline(tf, color="grey", linestyle=":", linewidth=0.8)
-        axes[1].annotate(f"flick {dw:+g} rad/s", (tf, 0), fontsize=8, color="grey")
+        axes[0].annotate(f" flick {dw:+g} rad/s", (tf, 1.0), xycoords=("data", "axes fraction"),
+                         va="top", fontsize=8, color="grey")
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("time [s]")
@@ -40,4 +39,3 @@ def plot_run(data: dict[str, np.ndarray], path: str, title: str = "",
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    _ = math  # degrees via numpy; math kept for callers' symmetry
