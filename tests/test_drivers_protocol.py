@@ -215,6 +215,23 @@ def test_no_reply_is_a_link_timeout_and_the_late_one_is_skipped(peer):
     assert s["timeouts"] == 1 and s["late"] == 1
 
 
+class StalledBridge(SerialBridge):
+    """Descheduled right after sending, past its deadline (a VM stall, a SIGSTOP)."""
+
+    def _send(self, *args, **kwargs):
+        super()._send(*args, **kwargs)
+        time.sleep(0.1)
+
+
+def test_a_reply_waiting_in_the_buffer_after_a_stall_is_not_a_timeout(peer):
+    p = peer(lambda kind, seq, payload: encode_reply(seq, 0, [0x42]))
+    b = StalledBridge(p.path, 115200, 0.02)  # the 100 ms stall is past the 20 ms deadline
+    b.open()
+    assert b.run([r(0x225)]) == [0x42]
+    assert b.stats()["timeouts"] == 0
+    b.close()
+
+
 def test_posted_write_ack_is_collected_with_the_next_request(peer):
     p = peer(lambda kind, seq, payload: encode_reply(seq, 0, [] if kind == POSTED else [9]))
     b = bridge(p.path)

@@ -241,6 +241,7 @@ class SerialBridge:
         """Read frames until the reply to ``seq`` (None: until every posted ack is in)."""
         reader = self._reader
         lost_acks = 0
+        last_look = False
         while True:
             if seq is None and not self._posted:
                 return STATUS_OK, []
@@ -252,6 +253,12 @@ class SerialBridge:
                 raise
             if frame is None:
                 remaining = deadline - time.monotonic()
+                if remaining <= 0 and not last_look:
+                    # past the deadline, but we may have been descheduled while the reply sat
+                    # in the tty buffer: read what is there (without waiting) before giving up
+                    last_look = True
+                    self._fill(0.0)
+                    continue
                 if remaining <= 0:
                     self._abandon(seq)
                     what = f"seq {seq}" if seq is not None else "posted writes"
