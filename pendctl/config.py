@@ -332,6 +332,9 @@ class DaemonConfig(Section):
     flight_recorder_s: PosFloat = 5.0  # seconds of telemetry kept and dumped on a trip
     flight_recorder_dir: str = "/var/lib/pendctl"  # where trip recordings go
     status_interval_s: PosFloat = 1.0  # terminal status line / stats log period [s]
+    # lock-step test runs only (against `pendctl simdaq --lockstep`, never a real rig): the loop
+    # runs free, no sleep, simulated time k * period, lateness 0; the simulated rig sets the pace
+    free_run: bool = False
     realtime: RealtimeConfig = RealtimeConfig()
 
 

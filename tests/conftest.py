@@ -20,3 +20,13 @@ def cfg():
 
 def load(*overrides: str, path: Path = CONFIG):
     return load_config(path, list(overrides)).config
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed HIL test's report carries its processes' logs (tests/hil.py sets ``hil_logs``)."""
+    outcome = yield
+    rep = outcome.get_result()
+    dump = getattr(item, "hil_logs", None)
+    if dump is not None and rep.failed:
+        rep.sections.append((f"HIL process logs ({rep.when})", dump()))

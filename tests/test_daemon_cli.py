@@ -100,3 +100,17 @@ def test_socket_group_that_does_not_exist(tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert "daemon.socket_group" in last and "no-such-group-pendctl" in last
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("backend", [["backend.sim.mode=realtime"],
+                                     ["backend.kind=pcl812", "backend.pcl812.transport=serial",
+                                      "backend.pcl812.device=/dev/null"]])
+def test_free_run_is_refused_unless_the_rig_is_simulated_in_lock_step(tmp_path, backend):
+    args = ["start", "--config", str(CONFIG), "--set", f"daemon.socket={tmp_path / 's.sock'}",
+            "--set", "daemon.free_run=true"]
+    for o in backend:
+        args += ["--set", o]
+    r = pendctl(*args)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "daemon.free_run" in last and "lockstep" in last

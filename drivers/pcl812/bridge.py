@@ -58,6 +58,15 @@ _PTY_MAJORS = frozenset((3, *range(136, 144)))  # BSD and Unix98 pty slaves
 _CDC_ACM_MAJOR = 166  # /dev/ttyACM*: USB CDC-ACM, full-speed USB whatever the baud
 
 
+def is_pseudo_terminal(path: str) -> bool:
+    """True for a pty slave: the far side is a program on this machine (simdaq), never a rig."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in _PTY_MAJORS
+
+
 class SerialBridge:
     name = "serial"
 

@@ -22,7 +22,10 @@ a second PC behind a null-modem cable) against the register-level emulator
 Control commands (one JSON object a line; each gets one JSON line back):
 ``break {channel, volts?}``, ``unbreak {channel?}``, ``drdy_stuck {on}``,
 ``silence {seconds? | on}``, ``corrupt {count? , rate?}``, ``latency {ms}``, ``watchdog {ms}``,
-``flick {dw}``, ``record {last?}``, ``truth``, ``stats``, ``quit``.
+``flick {dw}``, ``upright``, ``record {last?}``, ``truth``, ``stats``, ``quit``.
+``record`` carries the run-long ``angle_max_abs`` and ``slider_max_abs`` of every recorded
+row; ``stats`` carries ``t0_monotonic``: the record's ``t_wall_s`` plus it is CLOCK_MONOTONIC, the
+clock every process on the machine shares (so a test can line the record up with its own events).
 """
 
 from __future__ import annotations
@@ -113,11 +116,14 @@ class SimDaq:
         self.record: deque[tuple[Any, ...]] = deque(maxlen=record_len)
         self.valve_min = self.valve_max = self.valve_last = self.rig.valve_v
         self.dac_writes = 0
+        self.angle_max = self.slider_max = 0.0
         self._rec("start")
 
     # ----------------------------------------------------------------- record
     def _rec(self, event: str = "") -> None:
         t = self.rig.truth()
+        self.angle_max = max(self.angle_max, abs(t["angle_rad"]))  # run-long extremes: the
+        self.slider_max = max(self.slider_max, abs(t["slider_m"]))  # ring keeps only the last rows
         self.record.append((round(time.monotonic() - self.t0, 6), round(t["t_s"], 6),
                             round(self.rig.valve_v, 5), t["slider_m"], t["angle_rad"], t["dp_pa"],
                             event))
@@ -133,6 +139,7 @@ class SimDaq:
         return {"valve_min": self.valve_min, "valve_max": self.valve_max,
                 "valve_last": self.valve_last, "valve_now": self.emu.valve_volts(),
                 "dac_writes": self.dac_writes, "watchdog_nulls": self.watchdog_nulls,
+                "angle_max_abs": self.angle_max, "slider_max_abs": self.slider_max,
                 "frames": self.frames, "truth": self.rig.truth(), "fields": list(RECORD_FIELDS),
                 "samples": [list(x) for x in rows]}
 
@@ -149,7 +156,8 @@ class SimDaq:
             wr.writerows(self.record)
 
     def stats(self) -> dict[str, Any]:
-        return {"path": self.path, "frames": self.frames, "requests": self.requests,
+        return {"path": self.path, "t0_monotonic": self.t0, "frames": self.frames,
+                "requests": self.requests,
                 "posted": self.posted, "bad_frames": self.bad_frames, "dropped": self.dropped,
                 "corrupted_replies": self.corrupted, "bad_requests": self.bad_requests,
                 "watchdog_nulls": self.watchdog_nulls, "t_sim_s": self.rig.t,
@@ -241,6 +249,11 @@ class SimDaq:
                 self.rig.flick(float(msg["dw"]))
                 self.emu.invalidate()
                 self._rec("flick")
+            elif cmd == "upright":  # a person's hands: pendulum upright at rest, slider at the reference
+                ref = self.cfg.controller.slider_reference
+                self.rig.plant.set_state((ref, 0.0, 0.0, 0.0, 0.0))
+                self.emu.invalidate()
+                self._rec("upright")
             elif cmd == "record":
                 return {"ok": True, **self.record_doc(int(msg.get("last", 100)))}
             elif cmd == "truth":

@@ -7,6 +7,11 @@ late counts one overrun, skips the missed slots (no burst of catch-up cycles)
 and still passes its true lateness to ``tick``, so ``limits.max_latency_ms``
 trips on it.
 
+``free_run`` (``daemon.free_run``, for lock-step runs against ``pendctl simdaq
+--lockstep`` only, never a real rig): no sleep, slot ``k`` is due the moment
+slot ``k - 1`` is done, ``tick`` gets ``t = k * period`` and a lateness of 0;
+the simulated rig, advancing one period per read, sets the pace.
+
 Nothing here allocates per cycle beyond CPython's float boxing, logs, or
 touches the disk. Requests from other threads arrive as callables in
 :attr:`FixedRateLoop.commands` and run between two cycles, on the loop thread.
@@ -100,7 +105,8 @@ class FixedRateLoop:
     def __init__(self, period: float, tick: Callable[[float, float], Any], stats: LoopStats,
                  *, watchdog: Callable[[], Any] | None = None, watchdog_interval: float = 0.0,
                  watchdog_max_late: float = math.inf, on_ready: Callable[[], Any] | None = None,
-                 freeze_gc: bool = True, clock: Callable[[], float] = time.monotonic):
+                 freeze_gc: bool = True, clock: Callable[[], float] = time.monotonic,
+                 free_run: bool = False):
         if not period > 0:
             raise ValueError(f"period: got {period}, expected > 0")
         self.period = period
@@ -113,6 +119,7 @@ class FixedRateLoop:
         self.on_ready = on_ready
         self.freeze_gc = freeze_gc
         self.clock = clock
+        self.free_run = free_run
         self.commands: deque[_Call] = deque()
         self.stop_requested = False
         self.running = False
@@ -157,6 +164,7 @@ class FixedRateLoop:
         wd_every = self.watchdog_interval
         wd_late = self.watchdog_max_late
         ready = self.on_ready is None
+        free_run = self.free_run
         if self.freeze_gc:
             gc.collect()
             gc.freeze()  # everything allocated so far is never scanned again
@@ -167,8 +175,10 @@ class FixedRateLoop:
         k = 0
         try:
             while not self.stop_requested:
-                target = t0 + k * period
                 now = clock()
+                if free_run:  # slot k is due now: t = k * period, never late
+                    t0 = now - k * period
+                target = t0 + k * period
                 if now < target:
                     sleep(target - now)
                     now = clock()

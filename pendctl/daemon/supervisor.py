@@ -24,7 +24,7 @@ import threading
 import time
 from typing import Any, TextIO
 
-from drivers.base import Backend
+from drivers.base import Backend, DriverError
 from drivers.factory import make_backend
 from pendctl.calibration import load_zeros
 from pendctl.config import LoadedConfig
@@ -128,7 +128,7 @@ class Daemon:
         self.loop = FixedRateLoop(
             self.cycle.period, self.runner.tick, self.stats,
             watchdog=n.watchdog, watchdog_interval=n.watchdog_interval,
-            watchdog_max_late=cfg.limits.max_latency_ms * 1e-3,
+            watchdog_max_late=cfg.limits.max_latency_ms * 1e-3, free_run=d.free_run,
             on_ready=lambda: n.ready(f"{self.cycle.state}, loop running at {self.rate_hz:g} Hz"))
         self.recorder = FlightRecorder(self.telemetry, self.lc.resolve(d.flight_recorder_dir),
                                        d.flight_recorder_s, self.rate_hz)
@@ -158,6 +158,10 @@ class Daemon:
         log.info("starting", config=str(self.lc.path), overrides=self.lc.overrides, pid=os.getpid(),
                  backend=cfg.backend.kind, rate_hz=self.rate_hz, socket=cfg.daemon.socket)
         self._build()
+        if cfg.daemon.free_run:
+            self._check_free_run()
+            log.warning("free_run", detail="daemon.free_run: the loop runs unpaced, simulated time "
+                        "k * period; for pendctl simdaq --lockstep only, never a real rig")
         self.server.bind()  # before the backend: a second daemon must not touch the valve
         main = threading.current_thread() is threading.main_thread()
         old_handlers = {}
@@ -165,7 +169,14 @@ class Daemon:
             if main:
                 for sig in (signal.SIGTERM, signal.SIGINT):
                     old_handlers[sig] = signal.signal(sig, self._on_signal)
-            self.backend.open()  # the null first
+            try:
+                self.backend.open()  # the null first
+            except DriverError as exc:
+                if isinstance(exc, UserError):
+                    raise
+                # e.g. a bridge that does not answer (wrong tty, simdaq not running, unpowered)
+                raise UserError(f"pendctl: start: opening the {self.backend.name} backend: {exc.reason}: "
+                                f"{exc}; the null was not confirmed, nothing started") from None
             log.info("backend_open", backend=self.backend.name, simulated=self.backend.simulated,
                      valve_v=self.backend.last_v)
             try:
@@ -177,7 +188,7 @@ class Daemon:
                     self.loop.run()
                 finally:
                     realtime.back_to_normal()
-                    self.backend.safe()
+                    self._null_on_exit("safe", self.backend.safe)
             except BaseException as exc:
                 if not isinstance(exc, UserError):
                     log.critical("loop_crashed", error=repr(exc), valve_v=self.backend.last_v)
@@ -186,7 +197,7 @@ class Daemon:
             finally:
                 self.notifier.stopping(f"stopping ({self.stop_reason or 'error'})")
                 try:
-                    self.backend.close()  # the null again, then release
+                    self._null_on_exit("close", self.backend.close)  # the null again, then release
                 finally:
                     self.monitor.stop()
                     self._flush_streams()
@@ -203,6 +214,34 @@ class Daemon:
                  valve_v=self.backend.last_v, cycles=self.stats.cycles, overruns=self.stats.overruns,
                  trips=self.cycle.latch.count, **extra)
         return self.exit_code
+
+    def _check_free_run(self) -> None:
+        """An unpaced loop on a real rig would run the gain at the wrong period: refuse it
+        unless the far side is provably simulated (the lock-step sim backend, or a pty)."""
+        b = self.cfg.backend
+        if b.kind == "sim" and b.sim.mode == "lockstep":
+            return
+        if b.kind == "pcl812" and b.pcl812.transport == "serial":
+            from drivers.pcl812.bridge import is_pseudo_terminal
+
+            if is_pseudo_terminal(b.pcl812.device):
+                return
+        raise UserError(f"config error: {self.lc.path}: daemon.free_run: got true, expected false "
+                        f"unless the rig is simulated in lock step (backend.sim.mode: lockstep, or "
+                        f"pendctl simdaq --lockstep on a pseudo-terminal); {b.kind} "
+                        f"{b.pcl812.device if b.kind == 'pcl812' else b.sim.mode} is not")
+
+    def _null_on_exit(self, step: str, fn: Any) -> None:
+        """The null on the way out. A link already gone (the trip that stopped us, or a pulled
+        cable) must not turn a stop into a crash: say so, exit 1, and go."""
+        try:
+            fn()
+        except DriverError as exc:
+            self.exit_code = 1
+            self.log.critical("null_not_confirmed", step=step, reason=exc.reason, error=str(exc),
+                              valve_v=self.backend.last_v,
+                              action="the valve may NOT be at its null: pendctl safe once the link "
+                              "is back (a bridge with a watchdog nulls it on its own)")
 
     def _realtime(self) -> None:
         rt = self.cfg.daemon.realtime

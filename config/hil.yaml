@@ -1,0 +1,189 @@
+# pendctl hardware-in-the-loop (HIL): the real daemon and the real PCL-812PG register-level
+# driver, over the serial bridge, against `pendctl simdaq` (a simulated card and rig in another
+# process) on a pseudo-terminal, or on a second PC behind a null-modem cable. See HIL.md.
+#
+#   terminal 1:  pendctl simdaq --config config/hil.yaml --control /tmp/pendctl-hil/simdaq.sock
+#                (prints the pty path, e.g. /dev/pts/3)
+#   terminal 2:  pendctl start --config config/hil.yaml --set backend.pcl812.device=/dev/pts/3
+#
+# The plant, sensors, estimator and controller are config/pendulum.yaml's (simdaq simulates the
+# rig from this same file). What differs from config/bridge.yaml is tuned for a HIL run on a
+# busy machine: a latency limit and a reply deadline that a few-millisecond scheduling stall
+# does not reach (this 2-core VM stalls for up to ~20 ms), a short run of bad frames tolerated,
+# and the daemon's socket and flight recorder in /tmp (the tests override both).
+#
+# SI units throughout (m, kg, s, rad, Pa, V, N) unless a key's name says
+# otherwise (max_latency_ms, derivative_cutoff_hz). Every key is validated:
+# an unknown key, a wrong type or a meaningless value is a one-line error.
+# Override any key from the command line: --set controller.rate_hz=500
+# Relative paths are relative to this file's folder.
+
+plant:
+  # The paper's list of symbols.
+  m1: 1.5          # slider (piston + carriage) mass [kg]
+  m2: 0.06         # pendulum mass [kg]
+  L: 0.18          # pivot to the pendulum's centre of gravity [m] (rod 0.40 m, telescopic)
+  J: 0.0           # pendulum inertia about its centre of gravity [kg m^2]; the paper uses 0 (point mass)
+  g: 9.81          # gravity [m/s^2]
+  b: 65.0          # viscous friction of the slider [N s/m]
+  A: 1.8e-4        # piston area [m^2] (15 mm bore)
+  tau: 0.12        # valve + chamber pressure lag, tau dp' + dp = K u [s]
+  K: 1.1e5         # pressure gain [Pa/V] (0.11 MPa/V)
+  stroke: 0.5      # cylinder stroke, end cap to end cap [m]
+  friction:
+    # Stick friction of the slider, reset-integrator model (Haessig & Friedland 1991),
+    # as the paper simulated it. The paper gives no numbers; these are ASSUMPTIONS:
+    # a 15 mm bore cylinder breaks away at about 32-36 N at its minimum operating
+    # pressure (catalogue, an upper bound); the running Coulomb force of a good
+    # rodless cylinder carriage is a few newtons. `pendctl bench-friction` tabulates
+    # the effect of 0-10 N.
+    model: reset_integrator   # reset_integrator | none
+    coulomb: 3.0              # sliding friction Fc = k z0 [N]
+    static: 4.5               # breakaway friction Fs = (1 + a) k z0 [N] (>= coulomb)
+    stiffness: 1.0e5          # bristle stiffness k [N/m]: stuck mode sqrt(k/m) = 253 rad/s
+    damping: null             # bristle damping beta [N s/m]; null = critical, 2 sqrt(k (m1 + m2))
+
+valve:
+  # FESTO MPYE-5 proportional 5/3 valve. 5 V is the spool's mid (closed) position;
+  # 0 V is FULL FLOW one way, never a safe output. The null is written on open,
+  # every stop, every fault and every exit.
+  null_voltage: 5.0   # command with no flow [V]
+  min_voltage: 0.0    # lowest command sent [V]
+  max_voltage: 10.0   # highest command sent [V]
+  dac_bits: 12        # PCL-812PG D/A resolution [bits]
+  dac_min: 0.0        # D/A output at code 0 [V]
+  dac_max: 10.0       # D/A output at code 4095 [V] (0-10 V reference jumper)
+
+sensors:
+  # Volts at the A/D to SI: value = scale * (volts - offset). A reading outside
+  # [valid_min, valid_max] is a broken wire or a dead sensor: a fault, never a value.
+  # The scalings are ASSUMPTIONS for the simulated rig (the paper gives none):
+  # measure your reference cards and put the real numbers here, then run
+  # `pendctl calibrate` for the zeros.
+  slider:             # FESTO MLO-POT-500 linear potentiometer via its reference card
+    channel: 0        # A/D channel 0..15
+    scale: 0.05       # [m/V]: +-5 V spans +-0.25 m, the whole stroke
+    offset: 0.0       # [V] at the stroke centre
+    valid_min: -4.95  # [V]
+    valid_max: 4.95   # [V]
+  angle:              # Spectrol servo potentiometer via its reference card
+    channel: 1
+    scale: 0.1        # [rad/V]: +-5 V spans +-0.5 rad (+-28.6 deg)
+    offset: 0.0       # [V] with the pendulum upright
+    valid_min: -4.95
+    valid_max: 4.95
+  pressure_a:         # SMC ISE4-01-26 on chamber A: 1-5 V for 0-1 MPa gauge (assumed)
+    channel: 2
+    scale: 2.5e5      # [Pa/V]
+    offset: 1.0       # [V] at 0 Pa gauge
+    valid_min: 0.8    # [V] below the live zero: wire broken
+    valid_max: 4.95   # [V]
+  pressure_b:         # the same on chamber B; dp = pA - pB
+    channel: 3
+    scale: 2.5e5
+    offset: 1.0
+    valid_min: 0.8
+    valid_max: 4.95
+  adc_bits: 12        # A/D resolution [bits]
+  adc_range: 5.0      # bipolar full scale, +-5 V jumper [V]
+  calibration_file: null   # zeros from `pendctl calibrate`; null = use the offsets above
+
+estimator:
+  # Full state from the three measurements [q1, q2, dp].
+  kind: kalman               # kalman | filtered_derivative (see README: friction table)
+  derivative_cutoff_hz: 20.0 # corner of the filtered derivative s / (s / (2 pi fc) + 1) [Hz]
+  lowpass_hz: null           # optional first-order low-pass on q1, q2, dp [Hz]; null = off
+  kalman:                    # steady-state Kalman filter on the same ZOH model (kind: kalman)
+    force_noise: 2.0         # process noise: unmodelled force on the slider, 1 sigma [N]
+    torque_noise: 0.005      # process noise: disturbance torque on the pendulum [N m]
+    pressure_noise: 2.0e3    # process noise on dp [Pa]
+    slider_noise: 2.0e-4     # measurement noise of q1 [m]
+    angle_noise: 5.0e-4      # measurement noise of q2 [rad]
+    dp_noise: 2.0e3          # measurement noise of dp [Pa]
+
+controller:
+  rate_hz: 200.0       # control loop rate [Hz]
+  kind: lqr            # lqr | pd (the paper's first try: PD on the angle only; the slider drifts)
+  lqr:
+    # The paper started from Q = C'C, R = I. With dp in pascals that weighting is
+    # meaningless (a pascal is not a metre), so Q comes from Bryson's rule instead:
+    # Q_ii = 1 / (acceptable max of state i)^2, R = 1 / (acceptable valve excursion)^2.
+    state_max: [0.05, 0.5, 0.01, 0.5, 2.0e5]  # [m, m/s, rad, rad/s, Pa]
+    input_max: 2.0     # [V] from the null
+    Q: null            # explicit Q (5 diagonal values or 5x5); overrides state_max
+    R: null            # explicit R [1/V^2]; overrides input_max
+  pd:
+    kp: 60.0           # [V/rad]
+    kd: 6.0            # [V/(rad/s)]
+  gain: null           # explicit K, 5 numbers [V/m, V/(m/s), V/rad, V/(rad/s), V/Pa]; replaces the design
+  slider_reference: 0.0  # slider set-point from the stroke centre [m]
+  friction_compensation:
+    enabled: false     # feed-forward of the Coulomb force in the sign of the slider velocity
+    force: 0.0         # [N]
+    velocity_band: 0.01  # smoothing of the sign, tanh(v / band) [m/s]
+
+limits:
+  stroke: 0.2          # trip when the slider is farther than this from the centre [m] (< stroke/2)
+  angle: 0.35          # trip when |angle| exceeds this [rad] (20 deg)
+  pressure_min: -1.0e5 # trip when a chamber reads below this, gauge [Pa]
+  pressure_max: 8.0e5  # trip when a chamber reads above this, gauge [Pa]
+  # HIL: 150 ms, 30 periods. The lab's 25 ms would trip on this VM's ordinary stalls (up to
+  # ~20 ms, plus simdaq's own); the latency test stalls the daemon for 400 ms, far past it.
+  max_latency_ms: 150.0 # trip when a cycle starts later than this behind schedule [ms]
+  # A bad frame (CRC error, short or late reply, a reply missing its deadline) skips one cycle,
+  # the D/A holding its last command; this many in a row trip. 3 x link_timeout_s = 150 ms,
+  # the same budget as max_latency_ms.
+  max_corrupt_frames: 3  # bad bridge frames in a row before a trip
+  arm_angle: 0.03      # capture window: |angle| below this [rad] ...
+  arm_stroke: 0.05     # ... and |slider| within this of the reference [m] ...
+  arm_hold_s: 0.5      # ... for this long [s] before the controller takes over
+
+backend:
+  kind: pcl812         # sim | pcl812 (here: the serial bridge to `pendctl simdaq`)
+  # sim: the rig simdaq simulates behind the card (its mode key is not used: simdaq runs in
+  # real time unless started with --lockstep)
+  sim:
+    mode: realtime     # realtime (wall clock) | lockstep (one period per read)
+    seed: 1            # sensor-noise seed; null = fresh each run
+    noise:             # sensor noise at the A/D input, 1 sigma [V]
+      slider: 1.0e-3
+      angle: 1.0e-3
+      pressure_a: 2.0e-3
+      pressure_b: 2.0e-3
+    chamber_mean_pressure: 3.0e5  # (pA + pB) / 2, gauge [Pa] (6 bar supply)
+    initial_angle: 0.0  # [rad]
+    initial_slider: 0.0 # from the stroke centre [m]
+    max_step_s: 1.0e-3  # longest integration sub-step [s]
+  pcl812:
+    base_address: 0x220  # I/O base of the card
+    transport: serial    # devport (/dev/port, needs CAP_SYS_RAWIO) | serial (a bridge)
+    device: /dev/ttyUSB0 # the bridge tty; for simdaq: --set backend.pcl812.device=/dev/pts/N
+    baudrate: 921600     # the bridge's UART rate, 8N1 (a pty ignores it)
+    check_baud: auto     # refuse a baudrate too slow for a cycle in half the period: true | false |
+                         # auto (true unless the device is a pty or USB CDC-ACM, which ignore baud)
+    # A pty round trip takes ~0.1-0.2 ms, but simdaq runs at normal priority on a busy machine:
+    # 50 ms is 2.5 times the worst stall seen here, so a reply misses it only when something is
+    # really wrong; a miss is a bad frame (see limits.max_corrupt_frames), not a trip.
+    link_timeout_s: 0.05 # reply deadline for one bridge round trip [s]
+    adc_gain_code: 0     # 0..4: full scale / 2**code
+    dac_channel: 1       # D/A channel wired to the valve (1 or 2)
+    drdy_poll_max: 200   # DRDY polls before a conversion timeout
+    settle_us: 2.0       # multiplexer settle after a channel change [us]
+
+daemon:
+  socket: /tmp/pendctl-hil/pendctl.sock  # control socket (JSON lines); tests put theirs in a tmp dir
+  socket_group: null              # group allowed on the socket; null = owner only
+  exit_on_fault: false            # true: exit non-zero on a trip instead of holding FAULT
+  flight_recorder_s: 5.0          # telemetry kept and written on a trip [s]
+  flight_recorder_dir: /tmp/pendctl-hil  # where trip recordings go (tests: a tmp dir)
+  status_interval_s: 1.0          # status line and statistics log period [s]
+  # Lock-step runs only: with `pendctl simdaq --lockstep` (the rig advances one period per read)
+  # set it true and the loop runs unpaced, simulated time k * period, lateness 0, so ten minutes
+  # of balancing take well under a minute. Never true on a real rig (nothing paces the valve).
+  free_run: false
+  realtime:
+    enabled: true      # try SCHED_FIFO, mlockall, CPU affinity
+    required: false    # true: a refusal is an error (exit 2), not a warning
+    priority: 80       # SCHED_FIFO priority 1..99
+    cpu: null          # pin the loop to this CPU; null = leave it
+    lock_memory: true  # mlockall(MCL_CURRENT | MCL_FUTURE)

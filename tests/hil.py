@@ -1,0 +1,445 @@
+"""Hardware-in-the-loop helpers: `pendctl simdaq` and `pendctl start` in two processes over a pty.
+
+- :class:`SimDaqProc`: the simulated PCL-812PG and rig (config/hil.yaml), its control socket
+  and its record: the only source the HIL tests believe about the valve and the rig.
+- :class:`DaemonProc`: the real daemon on the pcl812 backend over the serial bridge, socket
+  and flight recorder in the test's tmp folder.
+- :class:`Relay`: a null-modem cable in a process: two ptys with bytes copied between them
+  (simdaq on one end, the daemon on the other); SIGKILL it and the cable is pulled.
+- :class:`Hil`: owns the processes of one test and tears them down, bounded in time; the
+  ``hil_logs`` it sets on the test item lets tests/conftest.py append the processes' logs to
+  a failure report.
+
+Every wait is bounded. Nothing asserts a tight timing: this VM stalls for several ms at a
+time (HARDWARE.md); counts of cycles come from simdaq's record, which stalls do not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from pendctl.model.quantise import dac_code, dac_volts
+
+ROOT = Path(__file__).resolve().parent.parent
+HIL = ROOT / "config" / "hil.yaml"
+PERIOD = 1 / 200.0  # controller.rate_hz in config/hil.yaml
+NULL_V = dac_volts(dac_code(5.0, 0.0, 10.0, 12), 0.0, 10.0, 12)  # the null's D/A code, in volts
+LSB = 10.0 / 4095
+WAIT = 30.0  # generous bound for a child to start, answer or stop
+FIELDS = ("t_wall_s", "t_sim_s", "valve_v", "slider_m", "angle_rad", "dp_pa", "event")
+
+
+def pendctl(*args: str, timeout: float = WAIT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pendctl", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def at_null(volts: float) -> bool:
+    return abs(volts - NULL_V) <= LSB / 2
+
+
+def _tail(path: Path, n: int = 40) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError as exc:
+        return f"({path}: {exc.strerror})"
+    return "\n".join(lines[-n:])
+
+
+def _read_line(stream: Any, timeout: float) -> str:
+    if not select.select([stream], [], [], timeout)[0]:
+        return ""
+    return stream.readline().strip()
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return -1
+
+
+def _stop_proc(p: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0) -> None:
+    """SIGCONT (it may be stopped), ``sig``, wait; SIGKILL if it does not go in time."""
+    if p.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(p.pid, signal.SIGCONT)
+        p.send_signal(sig)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(timeout)
+
+
+# ============================================================================ the record
+class Record:
+    """simdaq's record rows as dicts (t_wall_s made CLOCK_MONOTONIC), with the cycle view.
+
+    A row is written on every frame that triggers a conversion (a read: the rig's state as
+    the A/D sampled it), on every D/A write, on events (flick, break, watchdog, upright) and,
+    in real time, every 10 ms without a read. A D/A row is the one that does not advance the
+    simulated clock and carries no event: one per daemon cycle while it drives the valve.
+    """
+
+    def __init__(self, doc: dict[str, Any], t0: float):
+        self.doc = doc
+        self.rows = [dict(zip(FIELDS, r, strict=True)) for r in doc["samples"]]
+        for r in self.rows:
+            r["t"] = r["t_wall_s"] + t0
+        prev = None
+        for i, r in enumerate(self.rows):
+            r["i"] = i
+            r["dac"] = prev is not None and r["event"] == "" and r["t_sim_s"] == prev["t_sim_s"]
+            prev = r
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def dac_rows(self, after: float = -1e300) -> list[dict[str, Any]]:
+        """D/A rows later than monotonic time ``after``."""
+        return [r for r in self.rows if r["dac"] and r["t"] > after]
+
+    def dac_after(self, row: dict[str, Any]) -> list[dict[str, Any]]:
+        """D/A rows after ``row`` (by position, not time)."""
+        return [r for r in self.rows[row["i"] + 1:] if r["dac"]]
+
+    def cycles_to_null(self, row: dict[str, Any]) -> int:
+        """Daemon cycles after ``row`` until the valve got the null, counted in D/A writes
+        (1: the very next write was the null). 0 if no null was written after it."""
+        for n, r in enumerate(self.dac_after(row), 1):
+            if at_null(r["valve_v"]):
+                return n
+        return 0
+
+    def events(self, name: str) -> list[dict[str, Any]]:
+        return [r for r in self.rows if r["event"].startswith(name)]
+
+    def window(self, t_from: float, t_to: float) -> list[dict[str, Any]]:
+        return [r for r in self.rows if t_from <= r["t"] < t_to]
+
+
+# ============================================================================ simdaq
+class SimDaqProc:
+    """`pendctl simdaq` on a pty (or ``--link`` a device), control socket and record in ``tmp``."""
+
+    def __init__(self, tmp: Path, *args: str, watchdog_ms: float = 250.0, lockstep: bool = False,
+                 link: str | None = None, name: str = "simdaq"):
+        self.tmp = tmp
+        self.sock = str(tmp / f"{name}.sock")
+        self.rec_path = tmp / f"{name}-record.json"
+        self.err_path = tmp / f"{name}.stderr"
+        cmd = [sys.executable, "-m", "pendctl", "simdaq", "--config", str(HIL), "--control", self.sock,
+               "--record-out", str(self.rec_path), "--watchdog-ms", f"{watchdog_ms:g}", "--seed", "1"]
+        if lockstep:
+            cmd.append("--lockstep")
+        if link:
+            cmd += ["--link", link]
+        self._err = open(self.err_path, "w")  # noqa: SIM115 - closed in close()
+        self.proc = subprocess.Popen([*cmd, *args], stdout=subprocess.PIPE, stderr=self._err, text=True,
+                                     cwd=ROOT)
+        self.path = _read_line(self.proc.stdout, WAIT)
+        if not self.path.startswith("/dev/"):
+            self.close()
+            raise AssertionError(f"simdaq printed no device path (got {self.path!r}): "
+                                 f"{_tail(self.err_path)}")
+        self.t0 = self.ctl(cmd="stats")["t0_monotonic"]
+
+    def ctl(self, timeout: float = 10.0, **msg: Any) -> dict[str, Any]:
+        """One control command; its reply (asserted ok)."""
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(timeout)
+            s.connect(self.sock)
+            s.sendall(json.dumps(msg).encode() + b"\n")
+            buf = bytearray()
+            while not buf.endswith(b"\n"):
+                chunk = s.recv(1 << 20)
+                if not chunk:
+                    break
+                buf += chunk
+        out = json.loads(buf)
+        assert out.get("ok"), out
+        return out
+
+    def truth(self) -> dict[str, Any]:
+        """The rig now: ``truth`` (t_s, slider_m, angle_rad, ...) and ``valve_v`` at the D/A."""
+        return self.ctl(cmd="truth")
+
+    def record(self, last: int = 20000) -> Record:
+        return Record(self.ctl(cmd="record", last=last), self.t0)
+
+    def stats(self) -> dict[str, Any]:
+        return self.ctl(cmd="stats")
+
+    def rss_kb(self) -> int:
+        return _rss_kb(self.proc.pid)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(Exception):
+                self.ctl(timeout=2.0, cmd="quit")
+            try:
+                self.proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                _stop_proc(self.proc)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._err.close()
+
+    def logs(self) -> str:
+        return f"--- simdaq ({self.path}) stderr:\n{_tail(self.err_path)}"
+
+
+# ============================================================================ the daemon
+class DaemonProc:
+    """`pendctl start --config config/hil.yaml` on ``device``, socket and recorder in ``tmp``."""
+
+    def __init__(self, tmp: Path, device: str, *sets: str, name: str = "daemon"):
+        self.tmp = tmp
+        self.sock = str(tmp / f"{name}.sock")
+        self.frdir = tmp / f"{name}-flight"
+        self.err_path = tmp / f"{name}.stderr"
+        self.out_path = tmp / f"{name}.stdout"
+        self.sets = [f"backend.pcl812.device={device}", f"daemon.socket={self.sock}",
+                     f"daemon.flight_recorder_dir={self.frdir}", *sets]
+        cmd = [sys.executable, "-m", "pendctl", "start", "--config", str(HIL)]
+        for o in self.sets:
+            cmd += ["--set", o]
+        self._err = open(self.err_path, "w")  # noqa: SIM115 - closed in close()
+        self._out = open(self.out_path, "w")  # noqa: SIM115
+        self.p = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, cwd=ROOT)
+
+    @property
+    def pid(self) -> int:
+        return self.p.pid
+
+    def request(self, cmd: str, timeout: float = 10.0, **args: Any) -> dict[str, Any]:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(timeout)
+            s.connect(self.sock)
+            s.sendall(json.dumps({"cmd": cmd, **args}).encode() + b"\n")
+            buf = bytearray()
+            while not buf.endswith(b"\n"):
+                chunk = s.recv(1 << 20)
+                if not chunk:
+                    raise AssertionError(f"daemon closed the socket on {cmd}")
+                buf += chunk
+        return json.loads(buf)
+
+    def status(self) -> dict[str, Any]:
+        st = self.request("status")
+        assert st.get("ok"), st
+        return st
+
+    def wait_socket(self, timeout: float = WAIT) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.p.poll() is not None:
+                raise AssertionError(f"daemon exited {self.p.returncode}: {_tail(self.err_path)}")
+            try:
+                self.status()
+                return
+            except OSError:
+                time.sleep(0.05)
+        raise AssertionError(f"no daemon socket after {timeout} s: {_tail(self.err_path)}")
+
+    def wait_state(self, state: str, timeout: float = WAIT) -> dict[str, Any]:
+        end = time.monotonic() + timeout
+        st: dict[str, Any] = {}
+        while time.monotonic() < end:
+            st = self.status()
+            if st["state"] == state:
+                return st
+            time.sleep(0.02)
+        raise AssertionError(f"daemon state {st.get('state')} after {timeout} s, expected {state}; "
+                             f"trip {st.get('trip')}")
+
+    def cli(self, *args: str, timeout: float = WAIT) -> subprocess.CompletedProcess:
+        return pendctl(*args, "--socket", self.sock, timeout=timeout)
+
+    def wait(self, timeout: float = WAIT) -> int:
+        return self.p.wait(timeout)
+
+    def rss_kb(self) -> int:
+        return _rss_kb(self.p.pid)
+
+    def events(self) -> list[dict[str, Any]]:
+        out = []
+        for line in self.err_path.read_text(errors="replace").splitlines():
+            with contextlib.suppress(ValueError):
+                ev = json.loads(line)
+                if isinstance(ev, dict):
+                    out.append(ev)
+        return out
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def close(self) -> None:
+        _stop_proc(self.p)
+        self._err.close()
+        self._out.close()
+
+    def logs(self) -> str:
+        return f"--- daemon (pid {self.p.pid}, exit {self.p.poll()}) stderr:\n{_tail(self.err_path)}"
+
+
+# ============================================================================ a cable
+RELAY = r"""
+import os, select, signal, sys, tty
+a_m, a_s = os.openpty(); b_m, b_s = os.openpty()
+for fd in (a_s, b_s):
+    tty.setraw(fd)
+print(os.ttyname(a_s), os.ttyname(b_s), flush=True)
+n = {a_m: 0, b_m: 0}
+peer = {a_m: b_m, b_m: a_m}
+stop = False
+def _stop(*_):
+    global stop
+    stop = True
+signal.signal(signal.SIGTERM, _stop)
+while not stop:
+    try:
+        ready = select.select([a_m, b_m], [], [], 0.05)[0]
+    except InterruptedError:
+        continue
+    for fd in ready:
+        try:
+            data = os.read(fd, 65536)
+        except OSError:
+            continue
+        n[fd] += len(data)
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(peer[fd], view):]
+            except BlockingIOError:
+                select.select([], [peer[fd]], [], 0.01)
+print(n[a_m], n[b_m], flush=True)
+"""
+
+
+class Relay:
+    """Two ptys joined like a null-modem cable; counts the bytes each way.
+
+    ``a`` is for simdaq (``--link``), ``b`` for the daemon; :meth:`pull` (SIGKILL) closes
+    both ptys at once, as a pulled cable or a dead USB adapter does.
+    """
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", RELAY], stdout=subprocess.PIPE, text=True)
+        line = _read_line(self.proc.stdout, WAIT)
+        assert line, "the relay printed no ptys"
+        self.a, self.b = line.split()
+
+    def pull(self) -> None:
+        self.proc.kill()
+        self.proc.wait(WAIT)
+
+    def stop(self) -> tuple[int, int]:
+        """SIGTERM: bytes (from simdaq's side, from the daemon's side)."""
+        self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=WAIT)
+        a, b = out.split()
+        return int(a), int(b)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(WAIT)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+# ============================================================================ one test's rig
+class Hil:
+    """The processes of one HIL test; :meth:`close` tears them all down, bounded in time."""
+
+    def __init__(self, tmp: Path):
+        self.tmp = tmp
+        self.sims: list[SimDaqProc] = []
+        self.daemons: list[DaemonProc] = []
+        self.relays: list[Relay] = []
+
+    def simdaq(self, *args: str, **kw: Any) -> SimDaqProc:
+        sd = SimDaqProc(self.tmp, *args, name=f"simdaq{len(self.sims)}", **kw)
+        self.sims.append(sd)
+        return sd
+
+    def daemon(self, device: str, *sets: str) -> DaemonProc:
+        d = DaemonProc(self.tmp, device, *sets, name=f"daemon{len(self.daemons)}")
+        self.daemons.append(d)
+        return d
+
+    def relay(self) -> Relay:
+        r = Relay()
+        self.relays.append(r)
+        return r
+
+    def running(self, *sets: str, simdaq_args: tuple[str, ...] = (), **simdaq_kw: Any,
+                ) -> tuple[SimDaqProc, DaemonProc]:
+        """simdaq, then the daemon on its pty, balancing (RUNNING, read from the daemon)."""
+        sd = self.simdaq(*simdaq_args, **simdaq_kw)
+        d = self.daemon(sd.path, *sets)
+        d.wait_socket()
+        d.wait_state("RUNNING")
+        return sd, d
+
+    def logs(self) -> str:
+        parts = [d.logs() for d in self.daemons] + [s.logs() for s in self.sims]
+        return "\n".join(parts)
+
+    def close(self) -> None:
+        for d in self.daemons:  # the daemon first: the valve to null while the rig still answers
+            d.close()
+        for s in self.sims:
+            s.close()
+        for r in self.relays:
+            r.close()
+
+
+class Overtime(Exception):
+    """A HIL test ran past its time budget (a hang somewhere: the logs say where)."""
+
+
+@contextlib.contextmanager
+def hil_run(tmp: Path, item: Any = None, budget_s: float = 120.0) -> Iterator[Hil]:
+    """The processes of one test, torn down at the end; the test fails after ``budget_s``."""
+    h = Hil(tmp)
+    if item is not None:
+        item.hil_logs = h.logs
+
+    def _overtime(signum: int, frame: Any) -> None:
+        raise Overtime(f"HIL test over its {budget_s:g} s budget")
+
+    old = signal.signal(signal.SIGALRM, _overtime)
+    signal.setitimer(signal.ITIMER_REAL, budget_s)
+    try:
+        yield h
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        h.close()
+
+
+def wait_for(pred: Any, timeout: float, what: str, every: float = 0.01) -> Any:
+    """Poll ``pred()`` until it returns something truthy; bounded."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(every)
+    raise AssertionError(f"{what}: not within {timeout:g} s")

@@ -1,0 +1,314 @@
+"""HIL scenarios 2-8: faults on the rig, the link and the daemon, each ending at the valve's null.
+
+Every claim about the valve and the rig is read from simdaq's record (see tests/hil.py):
+cycles are counted in the D/A writes simdaq received, so a scheduling stall of this VM does
+not change a count; wall-clock figures are printed, never asserted tightly.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from tests.hil import HIL, LSB, NULL_V, PERIOD, at_null, hil_run, pendctl, wait_for
+
+STROKE = 0.2  # limits.stroke in config/hil.yaml [m]
+MAX_LATENCY_S = 0.150  # limits.max_latency_ms
+MAX_BAD = 3  # limits.max_corrupt_frames
+
+
+@pytest.fixture
+def hil(tmp_path, request):
+    with hil_run(tmp_path, request.node, budget_s=90) as h:
+        yield h
+
+
+def settle(seconds: float = 0.5) -> None:
+    time.sleep(seconds)
+
+
+def valve_holds_null(sd, rec, after_row) -> None:
+    """From the trip on, the D/A got nothing but the null, and holds it now."""
+    later = rec.dac_after(after_row)
+    assert all(at_null(r["valve_v"]) for r in later), [r["valve_v"] for r in later
+                                                       if not at_null(r["valve_v"])]
+    assert at_null(sd.truth()["valve_v"])
+
+
+# ---------------------------------------------------------------------------- 2. stroke limit
+def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
+    sd, d = hil.running()
+    settle(1.0)
+    sd.ctl(cmd="flick", dw=3.0)  # offline: the slider runs past 0.2 m with the angle near 3 deg
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "stroke", st["trip"]
+    settle(0.5)
+    rec = sd.record()
+    flick = rec.events("flick")[-1]
+    cross = next(r for r in rec.rows[flick["i"]:] if abs(r["slider_m"]) > STROKE)
+    n = rec.cycles_to_null(cross)
+    # the first read after the rig crossed sees it, unless the crossing was within the sensor's
+    # noise and quantisation of the limit: then the next one does
+    assert 1 <= n <= 2, n
+    null_row = rec.dac_after(cross)[n - 1]
+    before = rec.rows[cross["i"] - 1]
+    print(f"stroke trip: {n} cycle(s) after the first sample past the limit; the crossing fell between "
+          f"t_sim {before['t_sim_s']:.4f} and {cross['t_sim_s']:.4f} s, the null at "
+          f"{null_row['t_sim_s']:.4f} s ({(null_row['t_sim_s'] - before['t_sim_s']) / PERIOD:.2f} periods "
+          f"after the last sample inside); |angle| there {abs(cross['angle_rad']):.3f} rad")
+    assert abs(cross["angle_rad"]) < 0.3  # a stroke trip, the pendulum still up
+    valve_holds_null(sd, rec, null_row)
+    # latched: the rig falls, the daemon stays in FAULT and the valve at null
+    settle(1.0)
+    assert d.status()["state"] == "FAULT"
+    # a reset while the pendulum lies fallen does not re-arm
+    r = d.cli("reset")
+    assert r.returncode == 0 and "cleared" in r.stdout, r.stderr
+    t_reset = time.monotonic()
+    end = t_reset + 1.5
+    while time.monotonic() < end:
+        assert d.status()["state"] != "RUNNING"
+        time.sleep(0.05)
+    rec = sd.record()
+    assert all(at_null(x["valve_v"]) for x in rec.dac_rows(t_reset))
+    # hands stand it back upright; a reset then re-arms through the capture window
+    sd.ctl(cmd="upright")
+    t_up = time.monotonic()
+    if d.status()["state"] == "FAULT":  # the fallen pendulum tripped again on its rail
+        assert d.cli("reset").returncode == 0
+    st = d.wait_state("RUNNING", 15)
+    assert st["cycle"]["arms"] == 2
+    settle(1.0)
+    rec = sd.record()
+    driven = [x for x in rec.dac_rows(t_up) if not at_null(x["valve_v"])]
+    assert len(driven) > 50  # the controller drives the valve again
+    assert max(abs(x["angle_rad"]) for x in rec.window(t_up, 1e300)) < 0.05
+
+
+# ---------------------------------------------------------------------------- 3. wire break
+def test_angle_wire_break_trips_within_two_cycles(hil):
+    sd, d = hil.running()
+    settle()
+    sd.ctl(cmd="break", channel="angle")  # the input at the +rail
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "sensor_rail" and st["trip"]["values"]["channel"] == "angle", st["trip"]
+    rec = sd.record()
+    brk = rec.events("break angle")[-1]
+    n = rec.cycles_to_null(brk)
+    # the next read sees the rail and that cycle writes the null; the write of a cycle whose
+    # read came just before the break is the one allowed before it
+    assert 1 <= n <= 2, n
+    print(f"wire break: the null {n} D/A write(s) after the break")
+    valve_holds_null(sd, rec, rec.dac_after(brk)[n - 1])
+
+
+# ---------------------------------------------------------------------------- 4. DRDY stuck
+def test_drdy_stuck_is_a_typed_timeout_a_trip_and_no_hang(hil):
+    sd, d = hil.running()
+    settle()
+    t_cmd = time.monotonic()
+    sd.ctl(cmd="drdy_stuck", on=True)
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "conversion_timeout", st["trip"]
+    assert "DRDY" in st["trip"]["values"]["error"]
+    rec = sd.record()
+    after = rec.dac_rows(t_cmd)
+    n = next(i for i, r in enumerate(after, 1) if at_null(r["valve_v"]))
+    assert n <= 2, n  # the trip cycle writes the null (a confirmed safe())
+    print(f"DRDY stuck: the null {n} D/A write(s) after the fault")
+    valve_holds_null(sd, rec, after[n - 1])
+    # no hang: the loop keeps cycling (each read a bounded timeout) and answers
+    c0 = d.status()["loop"]["cycles"]
+    settle(0.5)
+    st = d.status()
+    assert st["loop"]["cycles"] > c0 + 20 and st["state"] == "FAULT"
+    assert st["backend"]["conversion_timeouts"] >= 1
+    r = d.cli("stop")
+    assert r.returncode == 0, r.stderr
+    assert d.wait(15) == 0
+    assert at_null(sd.truth()["valve_v"])
+
+
+# ---------------------------------------------------------------------------- 5. link lost
+WATCHDOG_S = 0.1  # simdaq --watchdog-ms in the link tests
+
+
+def _watchdog_null(sd, t_after: float):
+    """The record's watchdog row after ``t_after`` and the last D/A write before it."""
+    rec = sd.record()
+    wd = [r for r in rec.events("watchdog") if r["t"] > t_after]
+    assert wd, "simdaq's watchdog did not null the valve"
+    last_dac = [r for r in rec.rows[: wd[0]["i"]] if r["dac"]][-1]
+    return rec, wd[0], last_dac
+
+
+def stop_without_link(d) -> None:
+    """`pendctl stop` with the link gone: the daemon exits 1, says it could not confirm the null
+    (one event, no traceback), within a bounded time."""
+    r = d.cli("stop")
+    assert r.returncode == 0, r.stderr
+    assert d.wait(15) == 1
+    assert "Traceback" not in d.stderr()
+    ev = [e for e in d.events() if e.get("event") == "null_not_confirmed"]
+    assert ev and ev[0]["reason"] == "link_lost", ev
+
+
+def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(hil):
+    sd, d = hil.running(watchdog_ms=WATCHDOG_S * 1e3)
+    settle()
+    t0 = time.monotonic()
+    sd.ctl(cmd="silence", on=True)
+    t1 = time.monotonic()
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "link_timeout", st["trip"]
+    assert st["trip"]["values"]["bad_frames_in_a_row"] == MAX_BAD  # the configured count
+    wait_for(lambda: at_null(sd.truth()["valve_v"]), 5, "the valve at null")
+    rec, wd, last_dac = _watchdog_null(sd, t0 - 1.0)
+    quiet = wd["t"] - last_dac["t"]  # an upper bound of the time since the last frame
+    print(f"link silent: watchdog null {quiet * 1e3:.0f} ms after the last D/A write "
+          f"({(wd['t'] - t1) * 1e3:.0f} ms after the silence began; timeout {WATCHDOG_S * 1e3:.0f} ms); "
+          f"daemon tripped after {MAX_BAD} missed replies")
+    assert WATCHDOG_S * 0.9 <= quiet <= WATCHDOG_S + 0.25
+    assert all(at_null(r["valve_v"]) for r in rec.rows[wd["i"]:])
+    sd.ctl(cmd="silence", on=False)  # the link back: the daemon holds FAULT, writes the null
+    settle(0.3)
+    assert d.status()["state"] == "FAULT"
+    assert at_null(sd.truth()["valve_v"])
+
+
+def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
+    relay = hil.relay()  # a null-modem cable between two ptys
+    sd = hil.simdaq(link=relay.a, watchdog_ms=WATCHDOG_S * 1e3)
+    d = hil.daemon(relay.b)
+    d.wait_socket()
+    d.wait_state("RUNNING")
+    settle(1.0)
+    relay.pull()
+    t_pull = time.monotonic()
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] in ("link_lost", "link_timeout"), st["trip"]
+    if st["trip"]["reason"] == "link_timeout":
+        assert st["trip"]["values"]["bad_frames_in_a_row"] == MAX_BAD
+    wait_for(lambda: at_null(sd.truth()["valve_v"]), 5, "the valve at null")
+    _, wd, last_dac = _watchdog_null(sd, t_pull - 1.0)
+    print(f"cable pulled: daemon trip {st['trip']['reason']}; watchdog null "
+          f"{(wd['t'] - last_dac['t']) * 1e3:.0f} ms after the last D/A write")
+    assert wd["t"] - last_dac["t"] <= WATCHDOG_S + 0.25
+    # no hang: the loop still runs (each cycle fails fast) and the daemon stops cleanly
+    c0 = d.status()["loop"]["cycles"]
+    settle(0.3)
+    assert d.status()["loop"]["cycles"] > c0
+    stop_without_link(d)
+
+
+def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
+    sd, d = hil.running()
+    settle()
+    sd.proc.kill()  # the bridge dies: its pty closes under the daemon
+    sd.proc.wait(10)
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] in ("link_lost", "link_timeout"), st["trip"]
+    if st["trip"]["reason"] == "link_timeout":
+        assert st["trip"]["values"]["bad_frames_in_a_row"] == MAX_BAD
+    print(f"simdaq killed: daemon trip {st['trip']['reason']}: {st['trip']['values'].get('error')}")
+    stop_without_link(d)
+
+
+# ---------------------------------------------------------------------------- 6. SIGKILL
+def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
+    sd, d = hil.running(watchdog_ms=60000)  # a card without a watchdog, as the PCL-812PG is
+    settle()
+    sd.ctl(cmd="flick", dw=0.6)  # the valve works hard for a while
+    wait_for(lambda: abs(sd.truth()["valve_v"] - NULL_V) > 0.5, 2, "a valve command away from the null",
+             every=0.002)
+    os.kill(d.pid, signal.SIGKILL)
+    assert d.wait(10) == -signal.SIGKILL
+    t_kill = time.monotonic()
+    held = sd.truth()["valve_v"]
+    assert abs(held - NULL_V) > 0.1, held
+    settle(1.0)
+    rec = sd.record()
+    assert sd.truth()["valve_v"] == held  # the D/A holds the last command, as the card does
+    assert rec.dac_rows(t_kill) == [] and rec.doc["watchdog_nulls"] == 0
+    args = ["safe", "--config", str(HIL), "--set", f"backend.pcl812.device={sd.path}"]
+    r = pendctl(*args)
+    assert r.returncode == 0, r.stderr
+    assert "valve at null" in r.stdout
+    assert at_null(sd.truth()["valve_v"])
+    print(f"SIGKILL: the D/A held {held:.3f} V for 1 s until pendctl safe nulled it")
+
+
+# ---------------------------------------------------------------------------- 7. stalls
+def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
+    sd, d = hil.running(watchdog_ms=250)
+    settle()
+    # short stalls: 20 ms, far under the 150 ms limit (and the 250 ms watchdog)
+    for _ in range(3):
+        os.kill(d.pid, signal.SIGSTOP)
+        time.sleep(0.02)
+        os.kill(d.pid, signal.SIGCONT)
+        settle(0.4)
+    st = d.status()
+    assert st["state"] == "RUNNING" and st["cycle"]["trips"] == 0, st["trip"]
+    assert sd.record().doc["watchdog_nulls"] == 0
+    # a long stall: 400 ms; simdaq's watchdog (now 100 ms) nulls the valve while the daemon is
+    # stopped, and the first cycle after SIGCONT trips on its lateness
+    sd.ctl(cmd="watchdog", ms=100)
+    t_stop = time.monotonic()
+    os.kill(d.pid, signal.SIGSTOP)
+    try:
+        time.sleep(0.4)
+    finally:
+        os.kill(d.pid, signal.SIGCONT)
+    t_cont = time.monotonic()
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "latency", st["trip"]
+    assert st["trip"]["values"]["late_ms"] > MAX_LATENCY_S * 1e3
+    rec = sd.record()
+    wd = [r for r in rec.events("watchdog") if t_stop < r["t"] < t_cont]
+    assert len(wd) == 1, "the bridge's watchdog nulled the valve during the stall"
+    # after SIGCONT at most one stale command (a cycle stopped between its read and its write
+    # completes that write) before the trip's null
+    after = rec.dac_after(wd[0])
+    n = next(i for i, r in enumerate(after, 1) if at_null(r["valve_v"]))
+    assert n <= 2, [r["valve_v"] for r in after[:n]]
+    valve_holds_null(sd, rec, after[n - 1])
+    late = st["trip"]["values"]["late_ms"]
+    print(f"stall: 3 x 20 ms no trip; 400 ms -> latency trip (late {late:.0f} ms), "
+          f"watchdog null {(wd[0]['t'] - t_stop) * 1e3:.0f} ms into the stall, the null {n} D/A write(s) "
+          "after it")
+
+
+# ---------------------------------------------------------------------------- 8. corrupt replies
+def test_corrupt_replies_counted_tolerated_then_a_trip(hil):
+    sd, d = hil.running()
+    settle()
+    st0 = d.status()
+    sd.ctl(cmd="corrupt", count=MAX_BAD - 1)  # one short of a trip
+    t_c = time.monotonic()
+    settle(1.0)
+    st = d.status()
+    assert st["state"] == "RUNNING" and st["cycle"]["trips"] == 0, st["trip"]
+    crc = st["backend"]["corrupt"] - st0["backend"]["corrupt"]
+    bad = st["runner"]["bad_frames_total"] - st0["runner"]["bad_frames_total"]
+    assert crc == MAX_BAD - 1, crc  # each caught by its CRC ...
+    assert bad >= MAX_BAD - 1, bad  # ... and counted a bad cycle (a stray timeout would add one)
+    assert sd.stats()["corrupted_replies"] == MAX_BAD - 1
+    rec = sd.record()
+    driven = [r for r in rec.dac_rows(t_c) if not at_null(r["valve_v"])]
+    assert len(driven) > 100  # the controller drove on through them
+    # a run of MAX_BAD: the trip
+    sd.ctl(cmd="corrupt", count=1000)
+    st = d.wait_state("FAULT", 10)
+    assert st["trip"]["reason"] == "frame_corrupt", st["trip"]
+    assert st["trip"]["values"]["bad_frames_in_a_row"] == MAX_BAD
+    sd.ctl(cmd="corrupt", count=0)
+    settle(0.3)
+    # the trip's safe() reached the D/A (only its reply was corrupted); FAULT writes the null
+    assert at_null(sd.truth()["valve_v"])
+    assert d.status()["state"] == "FAULT"
+    print(f"corrupt: {MAX_BAD - 1} tolerated (counted {bad}), {MAX_BAD} in a row tripped; "
+          f"valve {sd.truth()['valve_v']:.4f} V (null {NULL_V:.4f}, LSB {LSB * 1e3:.2f} mV)")
