@@ -30,3 +30,41 @@ def pytest_runtest_makereport(item, call):
     dump = getattr(item, "hil_logs", None)
     if dump is not None and rep.failed:
         rep.sections.append((f"HIL process logs ({rep.when})", dump()))
+
+
+@pytest.fixture
+def simdaq_thread():
+    """simdaq's server in a thread, lock-step, on a real pty: (config, SimDaq, pty path)."""
+    import threading
+
+    from drivers.sim.simdaq import SimDaq
+
+    cfg = load("backend.kind=pcl812", "backend.pcl812.transport=serial")
+    sd = SimDaq(cfg, lockstep=True, watchdog_s=10.0)
+    path = sd.open_link()
+    th = threading.Thread(target=sd.serve, daemon=True)
+    th.start()
+    yield cfg, sd, path
+    sd.stop = True
+    th.join(2)
+    sd.close()
+
+
+def json_line_request(path: str, msg: dict, timeout: float = 10.0) -> dict:
+    """One JSON-lines request on a Unix socket (simdaq's control socket); its reply, asserted ok."""
+    import json
+    import socket
+
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout)
+        s.connect(str(path))
+        s.sendall(json.dumps(msg).encode() + b"\n")
+        buf = bytearray()
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(1 << 20)
+            if not chunk:
+                break
+            buf += chunk
+    out = json.loads(buf)
+    assert out.get("ok"), out
+    return out

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from pendctl.model.quantise import dac_code, dac_volts
+from tests.conftest import json_line_request
 
 ROOT = Path(__file__).resolve().parent.parent
 HIL = ROOT / "config" / "hil.yaml"
@@ -159,19 +160,7 @@ class SimDaqProc:
 
     def ctl(self, timeout: float = 10.0, **msg: Any) -> dict[str, Any]:
         """One control command; its reply (asserted ok)."""
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(timeout)
-            s.connect(self.sock)
-            s.sendall(json.dumps(msg).encode() + b"\n")
-            buf = bytearray()
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(1 << 20)
-                if not chunk:
-                    break
-                buf += chunk
-        out = json.loads(buf)
-        assert out.get("ok"), out
-        return out
+        return json_line_request(self.sock, msg, timeout)
 
     def truth(self) -> dict[str, Any]:
         """The rig now: ``truth`` (t_s, slider_m, angle_rad, ...) and ``valve_v`` at the D/A."""

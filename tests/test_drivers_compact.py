@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import stat
-import threading
 
 import pytest
 
@@ -38,7 +37,6 @@ from drivers.pcl812.protocol import (
     wire_time_s,
 )
 from drivers.sim.emulator import Pcl812Emulator
-from drivers.sim.simdaq import SimDaq
 from pendctl.config import Pcl812Config
 from pendctl.errors import ConfigError, UserError
 from pendctl.model.quantise import adc_code, dac_code
@@ -240,17 +238,6 @@ def test_ignores_baud_tells_a_pty_and_a_cdc_acm_device_from_a_uart(tmp_path, mon
 
 
 # ----------------------------------------------------------------------------- over a real pty
-@pytest.fixture
-def simdaq_thread():
-    cfg = load("backend.kind=pcl812", "backend.pcl812.transport=serial", "backend.pcl812.check_baud=auto")
-    sd = SimDaq(cfg, lockstep=True, watchdog_s=10.0)
-    path = sd.open_link()
-    th = threading.Thread(target=sd.serve, daemon=True)
-    th.start()
-    yield cfg, sd, path
-    sd.stop = True
-    th.join(2)
-    sd.close()
 
 
 def test_bytes_per_cycle_measured_through_simdaq_on_a_pty(simdaq_thread):

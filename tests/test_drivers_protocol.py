@@ -34,8 +34,6 @@ from drivers.pcl812.protocol import (
     encode_ops,
     encode_reply,
 )
-from drivers.sim.simdaq import SimDaq
-from tests.conftest import load
 
 OPS = [w(0x22B, 1), w(0x22A, 3), delay(2), w(0x228, 0), w(0x22C, 0xFF), poll(0x225, 0x10, 200),
        r(0x225), r(0x224)]
@@ -282,17 +280,6 @@ def test_a_regular_file_is_not_a_serial_device(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the real server
-@pytest.fixture
-def simdaq_thread():
-    cfg = load("backend.kind=pcl812", "backend.pcl812.transport=serial")
-    sd = SimDaq(cfg, lockstep=True, watchdog_s=10.0)
-    path = sd.open_link()
-    th = threading.Thread(target=sd.serve, daemon=True)
-    th.start()
-    yield cfg, sd, path
-    sd.stop = True
-    th.join(2)
-    sd.close()
 
 
 def test_card_round_trip_through_simdaq_on_a_pty(simdaq_thread):

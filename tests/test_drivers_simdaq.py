@@ -7,11 +7,9 @@ tightly: this VM stalls for milliseconds at random.
 from __future__ import annotations
 
 import csv
-import json
 import os
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,7 +22,7 @@ from drivers.factory import make_backend
 from pendctl.cli.main import main
 from pendctl.config import load_config
 from pendctl.control.sensors import SensorMap
-from tests.conftest import CONFIG, ROOT
+from tests.conftest import CONFIG, ROOT, json_line_request
 
 BRIDGE = ROOT / "config" / "bridge.yaml"
 WAIT = 20.0  # generous bound for a child to start or stop
@@ -45,19 +43,7 @@ class SimDaqProc:
         assert self.path.startswith("/dev/"), self.path
 
     def ctl(self, **msg):
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-            s.settimeout(5.0)
-            s.connect(str(self.sock))
-            s.sendall(json.dumps(msg).encode() + b"\n")
-            buf = b""
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(1 << 20)
-                if not chunk:
-                    break
-                buf += chunk
-        out = json.loads(buf)
-        assert out["ok"], out
-        return out
+        return json_line_request(self.sock, msg, 5.0)
 
     def overrides(self, *extra: str) -> list[str]:
         return [f"backend.pcl812.device={self.path}", "backend.pcl812.link_timeout_s=0.2", *extra]
