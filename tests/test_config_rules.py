@@ -170,6 +170,8 @@ LIMIT_RANGES = {
     "arm_hold_s": (0.0, False, 600.0, False, {}),
     "max_overrun_fraction": (0.0, True, 1.0, False, {}),
     "overrun_window_s": (0.0, True, 60.0, False, {}),
+    "max_valve_swings": (1, False, 10000, False, {"valve_swing_window_s": 60.0}),
+    "valve_swing_window_s": (0.0, True, 60.0, False, {"max_valve_swings": 1}),
 }
 
 
@@ -188,6 +190,8 @@ ACCEPTED = [
     ("arm_hold_s", 0.0, {}), ("arm_hold_s", 600.0, {}),
     ("max_overrun_fraction", up(0.0), {}), ("max_overrun_fraction", 1.0, {}),
     ("overrun_window_s", up(0.0), {}), ("overrun_window_s", 60.0, {}),
+    ("max_valve_swings", 1, {}), ("max_valve_swings", 10000, {}),
+    ("valve_swing_window_s", up(0.0), {}), ("valve_swing_window_s", 60.0, {}),
 ]
 
 

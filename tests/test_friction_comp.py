@@ -171,7 +171,9 @@ def _volts(cyc, q1=0.0, q2=0.0):
 
 @pytest.mark.parametrize("kind", FRICTION_KINDS)
 def test_the_compensator_writes_nothing_but_the_null_outside_running(kind):
-    cfg = load(*KIND_SETS[kind], "limits.arm_hold_s=0.1")
+    # the synthetic angle below swings the command between the rails faster than any loop
+    # would: the valve-chatter trip is off here (tests/test_valve_chatter.py has it)
+    cfg = load(*KIND_SETS[kind], "limits.arm_hold_s=0.1", "limits.max_valve_swings=199")
     cyc = ControlCycle(cfg)
     null = cyc.valve.null
     for i in range(100):  # IDLE, held outside the capture window, moving
@@ -259,8 +261,9 @@ def test_with_the_pendulum_fallen_the_supervisor_trips_and_the_slider_stops(kind
         if t_trip is None and cyc.state == FAULT:
             t_trip = k
     # the pendulum's angle limit, or first the stroke (coulomb at 1000 N and the bound +-5 V is a
-    # relay on the velocity's sign): either way the supervisor, within the cycle
-    assert cyc.latch.reason in ("angle", "stroke") and t_trip is not None
+    # relay on the velocity's sign) or the valve slamming between its rails: either way the
+    # supervisor, within the cycle
+    assert cyc.latch.reason in ("angle", "stroke", "valve_chatter") and t_trip is not None
     assert all(v == cyc.valve.null for v in written[t_trip:])
     # before it, compensator at its largest on top of the feedback: still inside what the clamp allows
     lo, hi = cfg.valve.min_voltage, cfg.valve.max_voltage

@@ -84,6 +84,14 @@ class Config(Section):
                 f"{int(MAX_BLIND_S / period + 1e-9)} at controller.rate_hz {self.controller.rate_hz:g} "
                 f"(that many blind cycles in a row is {MAX_BLIND_S * 1e3:g} ms without control)"
             )
+        periods = lim.valve_swing_window_s * self.controller.rate_hz
+        if lim.max_valve_swings >= periods - 1e-9:
+            raise ValueError(
+                f"limits.max_valve_swings: got {lim.max_valve_swings}, expected fewer than the "
+                f"{periods:g} periods in limits.valve_swing_window_s {lim.valve_swing_window_s:g} s at "
+                f"controller.rate_hz {self.controller.rate_hz:g} (a swing takes at least one period: "
+                "the trip could never fire)"
+            )
         fc, valve = self.controller.friction_compensation, self.valve
         bound = fc.limit_share * (valve.max_voltage - valve.min_voltage)
         if fc.amplitude() > bound + 1e-12:

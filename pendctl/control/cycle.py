@@ -38,6 +38,7 @@ from pendctl.control.safety import (
     FaultLatch,
     LimitCheck,
     OverrunWatch,
+    ValveSwingWatch,
 )
 from pendctl.control.sensors import SensorMap, Zeros
 from pendctl.control.valve import ValveOutput
@@ -76,6 +77,8 @@ class ControlCycle:
         lim = cfg.limits
         self.overruns = OverrunWatch.for_rate(lim.max_overrun_fraction, lim.overrun_window_s,
                                               cfg.controller.rate_hz)
+        self.swings = ValveSwingWatch(lim.max_valve_swings, lim.valve_swing_window_s,
+                                      cfg.valve.min_voltage, cfg.valve.max_voltage)
         self._max_late = cfg.limits.max_latency_ms * 1e-3
         self.rail = -1  # the channel at a rail in the last reading, -1: all live
         self.volts: tuple[float, ...] = (math.nan,) * 4  # the last reading, as read
@@ -145,6 +148,9 @@ class ControlCycle:
                 u = exp.update(s.q1)
                 self.exp_ref, self.exp_excite = exp.r, exp.excite_now
             v = self.valve.command(u)
+            if self.swings.command(v, t):
+                return self.trip("valve_chatter", {"swings": self.swings.limit + 1,
+                                                   "window_s": self.swings.window, "valve_v": v})
             self.u = v - self.valve.null
             self.valve_v = v
             return v
@@ -152,7 +158,9 @@ class ControlCycle:
             self.state = RUNNING
             self.arms += 1
             self.friction.reset()
+            self.swings.clear()
             v = self.valve.command(self._command(x))
+            self.swings.command(v, t)
             self.u = v - self.valve.null
             self.valve_v = v
             return v
@@ -179,6 +187,7 @@ class ControlCycle:
         self.window.clear()
         self._stop_experiment(f"trip: {reason}")
         self.friction.reset()
+        self.swings.clear()
         return self._hold_null()
 
     # ------------------------------------------------------------------ experiments
@@ -197,6 +206,7 @@ class ControlCycle:
             ch = CHANNELS[self.rail]
             return f"{ch} sensor at its rail ({_v(self.volts[self.rail])} V): fix it first"
         exp.begin(self.sensors.q1)
+        self.swings.clear()
         self.experiment, self.recording, self.exp_code = exp, exp.record, exp.code
         self.exp_ref, self.exp_excite = exp.r, 0.0
         self.window.clear()
@@ -228,6 +238,7 @@ class ControlCycle:
         self.window.clear()
         self.friction.reset()
         self.overruns.clear()
+        self.swings.clear()
         self.primed = False
         self.state = IDLE
         return True

@@ -6,6 +6,8 @@
   window long enough to hand it to the controller.
 - :class:`BadFrameCounter` tolerates a short run of bad bridge frames.
 - :class:`OverrunWatch` tells sustained overruns (the PC cannot hold the rate) from a stall.
+- :class:`ValveSwingWatch` tells a valve slamming between its rails (a loop in a saturating
+  limit cycle) from a recovery, which made none.
 """
 
 from __future__ import annotations
@@ -112,13 +114,11 @@ class BadFrameCounter:
         self.run = 0
 
 
-class OverrunWatch:
-    """More than ``limit`` overruns within ``window`` seconds: the loop cannot hold its rate.
+class RecentEvents:
+    """More than ``limit`` events within ``window`` seconds.
 
-    An overrun is a cycle woken a period or more late. One scheduling stall, however long, is
-    one overrun (the loop skips the slots it missed); a rate the PC cannot hold gives one every
-    few cycles, without end. The times of the last ``limit + 1`` overruns sit in a ring, so a
-    count costs one store and one compare, and nothing is allocated.
+    The times of the last ``limit + 1`` events sit in a ring, so a count costs one store and
+    one compare, and nothing is allocated.
     """
 
     __slots__ = ("_i", "_times", "limit", "window")
@@ -129,7 +129,7 @@ class OverrunWatch:
         self._times = array("d", [-math.inf] * (limit + 1))
         self._i = 0
 
-    def overrun(self, t: float) -> bool:
+    def add(self, t: float) -> bool:
         """Count one at time ``t``; True when it makes more than ``limit`` within the window."""
         times = self._times
         i = self._i
@@ -140,15 +140,68 @@ class OverrunWatch:
         self._i = i
         return t - times[i] <= self.window  # times[i]: the oldest of the last limit + 1
 
-    @classmethod
-    def for_rate(cls, fraction: float, window: float, rate_hz: float) -> OverrunWatch:
-        """More than ``fraction`` of the ``window * rate_hz`` periods in a window."""
-        return cls(max(1, math.floor(fraction * window * rate_hz)), window)
-
     def recent(self, now: float) -> int:
-        """Overruns within the window before ``now`` (off the loop: it reads the whole ring)."""
+        """Events within the window before ``now`` (off the loop: it reads the whole ring)."""
         return int(np.count_nonzero(now - np.frombuffer(self._times, dtype=float) <= self.window))
 
     def clear(self) -> None:
         for i in range(len(self._times)):
             self._times[i] = -math.inf
+
+
+class OverrunWatch(RecentEvents):
+    """More than ``limit`` overruns within ``window`` seconds: the loop cannot hold its rate.
+
+    An overrun is a cycle woken a period or more late. One scheduling stall, however long, is
+    one overrun (the loop skips the slots it missed); a rate the PC cannot hold gives one every
+    few cycles, without end.
+    """
+
+    __slots__ = ()
+
+    def overrun(self, t: float) -> bool:
+        """Count one at time ``t``; True when it makes more than ``limit`` within the window."""
+        return self.add(t)
+
+    @classmethod
+    def for_rate(cls, fraction: float, window: float, rate_hz: float) -> OverrunWatch:
+        """More than ``fraction`` of the ``window * rate_hz`` periods in a window."""
+        return cls(max(1, math.floor(fraction * window * rate_hz)), window)
+
+
+# a command within this share of the valve span from min_voltage or max_voltage is at that rail
+RAIL_BAND = 0.05
+
+
+class ValveSwingWatch(RecentEvents):
+    """More than ``limit`` rail-to-rail swings of the valve command within ``window`` seconds.
+
+    A swing is the command reaching one rail (within :data:`RAIL_BAND` of the span) after it
+    last touched the other. A loop that has lost its margin on the rig it meets (the pneumatic
+    drive with an I/O delay: README "Safety") settles into a saturating oscillation, 0-10 V at
+    20-30 Hz, 40 swings a second, while the angle still looks held; a flick recovery on a
+    healthy loop made none. The valve, the slider's end caps and anyone near the rig should not
+    live in that limit cycle, and nothing else trips on it.
+    """
+
+    __slots__ = ("_hi", "_lo", "_side")
+
+    def __init__(self, limit: int, window: float, min_voltage: float, max_voltage: float):
+        super().__init__(limit, window)
+        band = RAIL_BAND * (max_voltage - min_voltage)
+        self._lo, self._hi = min_voltage + band, max_voltage - band
+        self._side = 0  # the rail touched last: -1 low, +1 high, 0 none since the last clear
+
+    def command(self, volts: float, t: float) -> bool:
+        """The command written at ``t``; True when it makes more than ``limit`` swings in the window."""
+        side = -1 if volts <= self._lo else (1 if volts >= self._hi else 0)
+        if side == 0 or side == self._side:
+            return False
+        last, self._side = self._side, side
+        if last == 0:  # the first rail touched since the clear: no swing yet
+            return False
+        return self.add(t)
+
+    def clear(self) -> None:
+        super().clear()
+        self._side = 0

@@ -20,8 +20,9 @@ What it mirrors, and nothing else (:func:`unsupported` says why a case is not):
   estimator (with its low-pass), plain state feedback (``controller.friction_compensation.kind:
   none``; a compensator's cases run on the one path), the D/A quantised valve, and the supervisor:
   sensor rails (a trip while RUNNING or on a pressure channel, "not armable" on the slider
-  or angle in IDLE), non-finite estimate, pressures, stroke and angle, the capture window,
-  the latched fault (lock step is never late: no latency or overrun trip);
+  or angle in IDLE), non-finite estimate, pressures, stroke and angle, the valve's
+  rail-to-rail swings, the capture window, the latched fault (lock step is never late: no
+  latency or overrun trip);
 - :func:`~pendctl.simulate.simulate`'s loop: the first read without an advance, rows
   recorded after the write, a flick applied after the row once the rig's clock reached it.
 
@@ -50,7 +51,7 @@ from pendctl.telemetry import COLUMNS, STATE_CODES
 
 BLOCK = 4096  # the rig's unit normals per draw (drivers/sim/rig.py SimRig.volts)
 IDLE, RUNNING, FAULT = STATE_CODES["IDLE"], STATE_CODES["RUNNING"], STATE_CODES["FAULT"]
-TRIP_REASONS = ("sensor_rail", "non_finite", "pressure", "stroke", "angle")
+TRIP_REASONS = ("sensor_rail", "non_finite", "pressure", "stroke", "angle", "valve_chatter")
 FLICK_TOL_S = 1e-12  # simulate(): a flick is due when t + this has reached it
 COL = {name: i for i, name in enumerate(COLUMNS)}
 MIN_GROUP = 24  # fewer cases of one structure than this run faster on the one path
@@ -481,6 +482,11 @@ class _Cycle:
         self.stroke, self.angle, self.pmin, self.pmax = lim._stroke, lim._angle, lim._pmin, lim._pmax
         w = cy.window
         self.w_angle, self.w_stroke, self.w_ref, self.need = w._angle, w._stroke, w._ref, w._need
+        sw = cy.swings  # ValveSwingWatch, per case: the rail touched last and a ring of swing times
+        self.sw_lo, self.sw_hi, self.sw_window = sw._lo, sw._hi, sw.window
+        self.sw_side = np.zeros(n, dtype=np.int64)
+        self.sw_times = np.full((sw.limit + 1, n), -math.inf)
+        self.sw_i = np.zeros(n, dtype=np.int64)
         if not (cy._max_late >= 0.0):
             raise RuntimeError("a negative latency limit")  # lock step: lateness 0 never trips
         self.state = np.full(n, IDLE, dtype=np.int64)
@@ -538,6 +544,31 @@ class _Cycle:
         code = np.where(pos < self.v_lo, float(self.v_lo),
                         np.where(pos >= self.v_hi + 1, float(self.v_hi), np.trunc(pos)))
         return self.dac_min + code * self.lsb
+
+    def _swings(self, v: np.ndarray, act: np.ndarray, running: np.ndarray, arm: np.ndarray | None,
+                t: float) -> np.ndarray | None:
+        """ValveSwingWatch.command for the cases that wrote a command (cleared on arm first);
+        the running cases it trips, or None."""
+        side = self.sw_side
+        if arm is not None and arm.any():
+            side = np.where(arm, 0, side)
+            self.sw_times[:, arm] = -math.inf
+        sd = np.where(v <= self.sw_lo, -1, np.where(v >= self.sw_hi, 1, 0))
+        new = act & (sd != 0) & (sd != side)
+        swing = new & (side != 0)
+        self.sw_side = np.where(new, sd, side)
+        if not swing.any():
+            return None
+        rows = np.nonzero(swing)[0]
+        idx = self.sw_i[rows]
+        self.sw_times[idx, rows] = t
+        idx = idx + 1
+        idx[idx == len(self.sw_times)] = 0
+        self.sw_i[rows] = idx
+        hit = np.zeros(len(v), dtype=bool)
+        hit[rows] = t - self.sw_times[idx, rows] <= self.sw_window
+        hit &= running
+        return hit if hit.any() else None
 
     def step(self, volts: list[np.ndarray], t: float) -> np.ndarray:
         """ControlCycle.step; the branches no case takes this period are skipped, not masked."""
@@ -600,6 +631,12 @@ class _Cycle:
         else:
             act = running
         v = np.where(act, self._command(x), self.null)
+        chatter = self._swings(v, act, running, arm, t)
+        if chatter is not None:
+            trip[chatter] = 5
+            tripped = True
+            v = np.where(chatter, self.null, v)
+            act = act & ~chatter
         if tripped:
             hit = trip >= 0
             self.trip_code = np.where(hit, trip, self.trip_code)

@@ -1,0 +1,180 @@
+"""The valve-chatter trip (limits.max_valve_swings in limits.valve_swing_window_s).
+
+A loop that has lost its margin on the rig it meets slams the valve between its rails while
+the angle still looks held: the shipped controller on the pneumatic drive with 5 ms of I/O
+delay swung 0-10 V forty times a second, and on the first-order drive with 35-50 ms of delay
+five to ten times a second with the pendulum swinging 3-15 deg. Nothing else tripped on
+either. These tests pin the rule's edges, that it trips those two rigs in simulated time
+through the one control path (the batch sweep engine included), and that a healthy recovery
+never comes near it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pendctl.config import LimitsConfig, load_config
+from pendctl.control.cycle import ControlCycle
+from pendctl.control.safety import RAIL_BAND, ValveSwingWatch
+from pendctl.errors import ConfigError
+from pendctl.simulate import simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "pendulum.yaml"
+LO, HI = 0.0, 10.0
+LOW, HIGH, MID = 0.2, 9.8, 5.0  # inside the low band, inside the high band, neither
+
+
+def watch(limit: int = 4, window: float = 1.0) -> ValveSwingWatch:
+    return ValveSwingWatch(limit, window, LO, HI)
+
+
+def swings_of(v: np.ndarray, lo: float = LO, hi: float = HI) -> int:
+    """Rail-to-rail swings in a valve trace, counted independently of ValveSwingWatch."""
+    band = RAIL_BAND * (hi - lo)
+    side = np.where(v <= lo + band, -1, np.where(v >= hi - band, 1, 0))
+    touched = side[side != 0]
+    return int(np.count_nonzero(touched[1:] != touched[:-1])) if touched.size else 0
+
+
+# ---------------------------------------------------------------------- the rule
+def test_a_swing_is_reaching_the_other_rail_and_the_first_rail_is_none():
+    w = watch(limit=1)
+    assert not w.command(LOW, 0.0)  # the first rail since the clear: no swing
+    assert not w.command(MID, 0.01)  # between the rails: nothing
+    assert not w.command(LOW, 0.02)  # the same rail again: no swing
+    assert not w.command(HIGH, 0.03)  # one swing: not more than the limit of 1
+    assert w.command(LOW, 0.04)  # the second within the window trips
+
+
+def test_the_band_is_five_percent_of_the_span_either_side():
+    band = RAIL_BAND * (HI - LO)
+    assert band == pytest.approx(0.5)
+    w = watch(limit=1)
+    for t, v in enumerate((LO + band, HI - band, LO + band)):  # on the band's edge counts
+        tripped = w.command(v, t * 0.01)
+    assert tripped
+    w = watch(limit=1)
+    for t, v in enumerate((math.nextafter(LO + band, HI), math.nextafter(HI - band, LO)) * 3):
+        assert not w.command(v, t * 0.01)  # just inside the span: never a rail
+
+
+def test_the_limit_is_more_than_max_valve_swings_in_the_window_edge_inclusive():
+    w = watch(limit=4, window=1.0)
+    assert not w.command(LOW, 0.0)
+    for i, t in enumerate((0.1, 0.2, 0.3, 0.4)):  # 4 swings: not more than 4
+        assert not w.command(HIGH if i % 2 == 0 else LOW, t)
+    assert w.command(HIGH, 1.1)  # the 5th, exactly one window after the 1st (0.1 s): trips
+    w = watch(limit=4, window=1.0)
+    w.command(LOW, 0.0)
+    for i, t in enumerate((0.1, 0.2, 0.3, 0.4)):
+        w.command(HIGH if i % 2 == 0 else LOW, t)
+    assert not w.command(HIGH, math.nextafter(1.1, 2.0))  # just past the window: the 1st fell out
+
+
+def test_slow_swings_never_trip_and_clear_forgets_the_rail():
+    w = watch(limit=2, window=1.0)
+    w.command(LOW, 0.0)
+    for k in range(1, 40):  # one swing a second, for ever: 1 in any window
+        assert not w.command(HIGH if k % 2 else LOW, k * 1.0)
+    w = watch(limit=1)
+    w.command(LOW, 0.0)
+    w.command(HIGH, 0.01)
+    w.clear()
+    assert not w.command(LOW, 0.02)  # first rail after the clear
+    assert not w.command(HIGH, 0.03)
+
+
+# ---------------------------------------------------------------------- config
+def test_the_defaults_are_four_swings_in_one_second():
+    """Every healthy recovery measured made none (test below); the slowest chatter measured
+    made five a second. config/pendulum.yaml does not set them: these are what runs."""
+    fields = LimitsConfig.model_fields
+    assert fields["max_valve_swings"].default == 4
+    assert fields["valve_swing_window_s"].default == 1.0
+    cfg = load_config(CONFIG).config
+    assert (cfg.limits.max_valve_swings, cfg.limits.valve_swing_window_s) == (4, 1.0)
+
+
+@pytest.mark.parametrize("sets,needle", [
+    (["limits.max_valve_swings=0"], "limits.max_valve_swings"),
+    (["limits.max_valve_swings=10001"], "limits.max_valve_swings"),
+    (["limits.max_valve_swings=2.5"], "limits.max_valve_swings"),
+    (["limits.valve_swing_window_s=0"], "limits.valve_swing_window_s"),
+    (["limits.valve_swing_window_s=60.5"], "limits.valve_swing_window_s"),
+    (["limits.valve_swing_window_s=nan"], "limits.valve_swing_window_s"),
+    (["limits.max_valve_swings=200"],
+     "limits.max_valve_swings: got 200, expected fewer than the 200 periods in "
+     "limits.valve_swing_window_s 1 s at controller.rate_hz 200"),
+    (["limits.valve_swing_window_s=0.02"], "expected fewer than the 4 periods"),
+])
+def test_bad_values_are_one_line_naming_the_key(sets, needle):
+    with pytest.raises(ConfigError) as e:
+        load_config(CONFIG, sets)
+    line = str(e.value)
+    assert needle in line and "\n" not in line, line
+
+
+def test_the_largest_limit_that_can_still_fire_is_accepted():
+    cfg = load_config(CONFIG, ["limits.max_valve_swings=199"]).config
+    assert cfg.limits.max_valve_swings == 199
+
+
+# ---------------------------------------------------------------------- on the one path
+def _run(sets: list[str], duration: float, dw: float = 0.5):
+    cfg = load_config(CONFIG, sets).config
+    return simulate(cfg, duration, [(2.0, dw)])
+
+
+def test_the_pneumatic_rig_with_5_ms_of_delay_trips_within_half_a_second_of_the_flick():
+    r = _run(["rig.drive=pneumatic", "rig.delay_s=0.005"], 4.0)
+    assert r.trip is not None and r.trip["reason"] == "valve_chatter", r.trip
+    assert 2.0 < r.trip["t_s"] < 2.5
+    assert r.trip["values"]["swings"] == 5 and r.trip["values"]["window_s"] == 1.0
+    t, v = r.column("t_s"), r.column("valve_v")
+    after = t >= r.trip["t_s"]
+    null = ControlCycle(load_config(CONFIG).config).valve.null  # the D/A's code nearest 5 V
+    assert np.all(v[after] == null)  # the null from then on
+    assert swings_of(v[~after]) == 4  # the fifth swing was never written: the null went out instead
+
+
+def test_a_slow_saturating_oscillation_trips_too():
+    """35 ms of delay on the first-order drive: 3-4 Hz, the pendulum swinging 3 deg, 10 swings a
+    second; the trip comes before 5 swings, within a second of the flick."""
+    r = _run(["rig.delay_s=0.035"], 4.0)
+    assert r.trip is not None and r.trip["reason"] == "valve_chatter", r.trip
+    assert 2.0 < r.trip["t_s"] < 3.0
+
+
+@pytest.mark.parametrize("drive,fc,dw", [("first_order", 10.0, 1.5),
+                                         ("pneumatic", 10.0, -2.5), ("pneumatic", 0.0, 2.5)])
+def test_a_healthy_recovery_from_a_large_flick_never_touches_both_rails(drive, fc, dw):
+    """The largest flicks the shipped loop recovers, with and without 10 N of friction: not one
+    swing, so the limit of 4 has all of its margin."""
+    r = _run([f"rig.drive={drive}", f"rig.friction.coulomb={fc}", f"rig.friction.static={1.5 * fc}"],
+             5.0, dw)
+    assert r.trip is None
+    assert swings_of(r.column("valve_v")) == 0
+
+
+def test_a_trip_reset_and_rearm_starts_counting_afresh():
+    cfg = load_config(CONFIG).config
+    cyc = ControlCycle(cfg)
+    cyc.state = "RUNNING"
+    cyc.swings.command(LOW, 0.0)
+    for k in range(1, 6):
+        cyc.swings.command(HIGH if k % 2 else LOW, k * 0.01)
+    cyc.trip("valve_chatter", {})
+    assert cyc.swings._side == 0 and cyc.swings._times.tolist() == [-math.inf] * 5
+
+
+def test_the_batch_sweep_engine_trips_where_the_one_path_does():
+    from tests.test_sweep import _batch_against_one_path
+
+    seen = _batch_against_one_path([], ["rig.delay_s=0.03:0.045:4", "rig.K=x0.9:1.3:2"], duration=3.5,
+                                   flicks=((1.0, 0.5),))
+    assert seen["valve_chatter"] >= 3, seen
