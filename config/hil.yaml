@@ -188,8 +188,9 @@ controller:
   friction_compensation:
     # Added to the feedback's command while RUNNING only (never outside it), at most limit_share
     # of the valve span either way. README "Friction compensation" tabulates every kind
-    # on 0-10 N of Coulomb friction: none of them beats plain LQR there, so the default is none.
-    kind: none           # none | coulomb | dither | knocker
+    # on 0-10 N of Coulomb friction. None meets issue 11's goal past 2 N; stick halves plain
+    # LQR's limit cycle for a slightly louder valve; the default stays none (README says why).
+    kind: none           # none | coulomb | dither | knocker | stick
     limit_share: 0.1     # bound on the compensator's output, share of valve max - min (0.1: +-1 V)
     coulomb:             # kind coulomb: force tanh(v / velocity_band) in the sign of the slider velocity
       force: 3.0         # Coulomb force fed forward [N] (plant.friction.coulomb)
@@ -202,6 +203,17 @@ controller:
       amplitude: 1.0     # pulse height [V] (at most limit_share x the valve span)
       width_s: 0.005     # pulse length [s], at least one control period
       interval_s: 0.025  # pulse to pulse [s], longer than width_s
+    stick:               # kind stick: the angle gains raised while the slider is stuck, a pull-back at breakaway
+      band: 3.0e-4       # the slider estimate inside +-band [m] ...
+      hold_s: 0.05       # ... for this long [s] with the piston force past force_gate: stuck
+      force_gate: 0.5    # [N]: a still slider with less force on it is balanced, not stuck
+      boost: 1.0         # while stuck the angle and angle-rate gains are (1 + boost) x the LQR's
+      rate_cutoff_hz: 8.0  # the extra rate term's low-pass [Hz], below half controller.rate_hz
+      deadband: 0.0      # on the extra demand, in angle [rad]
+      kick_gain: 0.2     # at breakaway, the force pulled back at this gain [V/N] ...
+      kick_ratio: 0.6    # ... toward this share of the breakaway force ...
+      kick_s: 0.03       # ... for this long [s]
+      output_cutoff_hz: 20.0  # the kind's output low-pass [Hz] (0: none), below half controller.rate_hz
 
 limits:
   stroke: 0.2          # trip when the slider is farther than this from the centre [m] (< stroke/2)

@@ -3,7 +3,7 @@
 The goal, in simulated time after a 0.5 rad/s flick: calm (|angle| < 0.25 deg to the end)
 within 3 s, residual <= 0.2 deg over the 60 s after it, valve std <= 0.5 V, for true Coulomb
 friction 0-10 N (breakaway 1.5x) with the controller designed for 3 N. The rows the shipped
-controller does not meet are xfail(strict) with the figures `benchmarks/bench_sim.py`
+controller and kind stick do not meet are xfail(strict) with the figures `benchmarks/bench_sim.py`
 printed, and a second test holds each row to what it does achieve, so a regression shows
 and so does a fix. The compensator writes nothing outside RUNNING (the cycle calls it only
 there and resets it on every arm, trip and reset), and its output is bounded whatever it is fed.
@@ -48,14 +48,16 @@ KIND_SETS = {  # each kind at parameters that make it act (and the largest bound
     "coulomb": [FC + "kind=coulomb", FC + "coulomb.force=1000", FC + "limit_share=0.5"],
     "dither": [FC + "kind=dither", FC + "dither.amplitude=5", FC + "limit_share=0.5"],
     "knocker": [FC + "kind=knocker", FC + "knocker.amplitude=5", FC + "limit_share=0.5"],
+    "stick": [FC + "kind=stick", FC + "stick.boost=10", FC + "stick.kick_gain=10", FC + "limit_share=0.5"],
 }
 assert set(KIND_SETS) == set(FRICTION_KINDS)
 
 
 @functools.cache
-def _goal(fc: float, dw: float, drive: str = "first_order"):
-    """One goal run of the shipped controller (cached: the goal and the bound tests share it)."""
-    return goal_case([*friction_sets(fc), f"rig.drive={drive}"], dw=dw, seed=1, after_s=60.0)
+def _goal(fc: float, dw: float, drive: str = "first_order", kind: str = "none"):
+    """One goal run (cached: the goal and the bound tests share it); kind none is plain LQR."""
+    return goal_case([*friction_sets(fc), f"rig.drive={drive}", *kind_sets(kind)], dw=dw, seed=1,
+                     after_s=60.0)
 
 
 def _unmet(measured: str):
@@ -63,46 +65,59 @@ def _unmet(measured: str):
 
 
 # ---------------------------------------------------------------------- the goal rows
-# Measured (plain LQR, the shipped default; seed 1, both signs, 60 s; benchmarks/bench_sim.py
-# prints seeds 1-3): 0 N meets the goal on both drives (residual 0.07 deg, valve std 0.19 V);
+# Measured (seed 1, both signs, 60 s; benchmarks/bench_sim.py prints seeds 1-3): plain LQR (the
+# shipped default) meets the goal at 0 N on both drives (residual 0.07 deg, valve std 0.19 V);
 # 5 N leaves a 0.64 deg limit cycle (0.79 on the pneumatic drive), 10 N 1.28 deg and 0.64 V
-# (pneumatic: 1.54 deg, 0.52 V). No kind meets it past 0 N either (README-friction.md's table).
+# (pneumatic: 1.54 deg, 0.52 V). Kind stick, the best, cuts those by 38-43 % and meets 0 N too.
 @pytest.mark.slow
-@pytest.mark.parametrize("fc,drive", [
-    (0.0, "first_order"),
-    pytest.param(5.0, "first_order", marks=_unmet("residual 0.64 deg, never calm to 0.25 deg")),
-    pytest.param(10.0, "first_order", marks=_unmet("residual 1.28 deg, valve std 0.64 V")),
-    (0.0, "pneumatic"),
-    pytest.param(5.0, "pneumatic", marks=_unmet("residual 0.79 deg on the pneumatic drive")),
-    pytest.param(10.0, "pneumatic", marks=_unmet("residual 1.54 deg, valve std 0.52 V, pneumatic")),
+@pytest.mark.parametrize("kind,fc,drive", [
+    ("none", 0.0, "first_order"),
+    pytest.param("none", 5.0, "first_order", marks=_unmet("residual 0.64 deg, never calm to 0.25 deg")),
+    pytest.param("none", 10.0, "first_order", marks=_unmet("residual 1.28 deg, valve std 0.64 V")),
+    ("none", 0.0, "pneumatic"),
+    pytest.param("none", 5.0, "pneumatic", marks=_unmet("residual 0.79 deg on the pneumatic drive")),
+    pytest.param("none", 10.0, "pneumatic", marks=_unmet("residual 1.54 deg, valve std 0.52 V, pneumatic")),
+    ("stick", 0.0, "first_order"),
+    pytest.param("stick", 5.0, "first_order", marks=_unmet("stick: residual 0.40 deg")),
+    pytest.param("stick", 10.0, "first_order", marks=_unmet("stick: residual 0.79 deg, valve 0.65 V")),
+    ("stick", 0.0, "pneumatic"),
+    pytest.param("stick", 5.0, "pneumatic", marks=_unmet("stick: residual 0.46 deg, pneumatic")),
+    pytest.param("stick", 10.0, "pneumatic", marks=_unmet("stick: 0.87 deg, 0.61 V, pneumatic")),
 ])
 @pytest.mark.parametrize("dw", [0.5, -0.5])
-def test_goal_row(fc, drive, dw):
-    o = _goal(fc, dw, drive)
+def test_goal_row(kind, fc, drive, dw):
+    o = _goal(fc, dw, drive, kind)
     assert o.trip is None
     assert o.calm_s <= CALM_WITHIN_S, o
     assert o.residual_deg <= RESIDUAL_DEG, o
     assert o.valve_std_v <= VALVE_STD_V, o
 
 
-# what each row does achieve (bench_sim's figures with a margin): it holds, it calms to 0.5 deg
-# (the paper's Fig. 4 criterion) where it did, the limit cycle and the valve no larger
-ACHIEVED = {  # (fc, drive): (residual max [deg], valve std max [V])
-    (0.0, "first_order"): (0.1, 0.3),
-    (5.0, "first_order"): (0.85, 0.5),
-    (10.0, "first_order"): (1.6, 0.8),
-    (0.0, "pneumatic"): (0.1, 0.3),
-    (5.0, "pneumatic"): (1.0, 0.5),
-    (10.0, "pneumatic"): (1.9, 0.7),
+# what each row does achieve (bench_sim's figures with a margin): it holds, the limit cycle and
+# the valve no larger; stick's cycle about 0.6 of plain's
+ACHIEVED = {  # (kind, fc, drive): (residual max [deg], valve std max [V])
+    ("none", 0.0, "first_order"): (0.1, 0.3),
+    ("none", 5.0, "first_order"): (0.85, 0.5),
+    ("none", 10.0, "first_order"): (1.6, 0.8),
+    ("none", 0.0, "pneumatic"): (0.1, 0.3),
+    ("none", 5.0, "pneumatic"): (1.0, 0.5),
+    ("none", 10.0, "pneumatic"): (1.9, 0.7),
+    ("stick", 0.0, "first_order"): (0.1, 0.3),
+    ("stick", 2.0, "first_order"): (0.22, 0.3),
+    ("stick", 5.0, "first_order"): (0.5, 0.5),
+    ("stick", 10.0, "first_order"): (0.95, 0.8),
+    ("stick", 0.0, "pneumatic"): (0.1, 0.3),
+    ("stick", 5.0, "pneumatic"): (0.6, 0.5),
+    ("stick", 10.0, "pneumatic"): (1.1, 0.7),
 }
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fc,drive", list(ACHIEVED))
+@pytest.mark.parametrize("kind,fc,drive", list(ACHIEVED))
 @pytest.mark.parametrize("dw", [0.5, -0.5])
-def test_each_row_holds_within_what_it_achieves(fc, drive, dw):
-    o = _goal(fc, dw, drive)
-    residual, valve = ACHIEVED[(fc, drive)]
+def test_each_row_holds_within_what_it_achieves(kind, fc, drive, dw):
+    o = _goal(fc, dw, drive, kind)
+    residual, valve = ACHIEVED[(kind, fc, drive)]
     assert o.trip is None and o.max_slider_m < load().limits.stroke
     assert o.residual_deg <= residual, o
     assert o.valve_std_v <= valve, o
@@ -244,7 +259,7 @@ def test_the_bound_clips_an_over_large_kind_and_a_nan_is_zero():
     assert dither.step([0.0] * 5, 0.0) == pytest.approx(0.0, abs=1e-9)  # back at phase 0
 
 
-@pytest.mark.parametrize("kind", ["coulomb", "dither", "knocker"])
+@pytest.mark.parametrize("kind", ["coulomb", "dither", "knocker", "stick"])
 def test_with_the_pendulum_fallen_the_supervisor_trips_and_the_slider_stops(kind):
     """The compensator at its largest cannot keep the slider going: the trip nulls the valve."""
     cfg = load(*KIND_SETS[kind])
@@ -276,14 +291,20 @@ def test_with_the_pendulum_fallen_the_supervisor_trips_and_the_slider_stops(kind
 # ---------------------------------------------------------------------- config
 @pytest.mark.parametrize("sets,needle", [
     ([FC + "enabled=true"], "friction_compensation.enabled: got a key that has moved, expected kind "
-                            "(none | coulomb | dither | knocker)"),
+                            "(none | coulomb | dither | knocker | stick)"),
     ([FC + "force=3"], "friction_compensation.force: got a key that has moved, expected coulomb.force"),
     ([FC + "kind=dither", FC + "dither.amplitude=1.5"], "dither.amplitude: got 1.5, expected at most"),
     ([FC + "kind=dither", FC + "dither.frequency_hz=100"], "expected below half rate_hz (100 Hz)"),
     ([FC + "kind=knocker", FC + "knocker.width_s=0.001"], "expected at least one period (0.005 s"),
     ([FC + "kind=knocker", FC + "knocker.interval_s=0.005"], "and below interval_s (0.005)"),
     ([FC + "limit_share=0.6"], "limit_share: got 0.6, expected a value in (0, 0.5]"),
-    ([FC + "kind=lugre"], "expected 'none', 'coulomb', 'dither' or 'knocker'"),
+    ([FC + "kind=lugre"], "expected 'none', 'coulomb', 'dither', 'knocker' or 'stick'"),
+    ([FC + "kind=stick", FC + "stick.rate_cutoff_hz=100"], "stick.rate_cutoff_hz: got 100.0, expected below "
+                                                           "half rate_hz (100 Hz)"),
+    ([FC + "kind=stick", FC + "stick.output_cutoff_hz=150"], "stick.output_cutoff_hz: got 150.0"),
+    ([FC + "stick.boost=-1"], "stick.boost: got -1, expected a value in [0, 10]"),
+    ([FC + "stick.band=0"], "stick.band: got 0, expected a value in [1e-05, 0.005]"),
+    ([FC + "stick.kick_ratio=1.5"], "stick.kick_ratio: got 1.5, expected a value in [0, 1]"),
     ([FC + "coulomb.force=-1"], "coulomb.force: got -1, expected a value in [0, 1000]"),
     ([FC + "coulomb.velocity_band=0"], "coulomb.velocity_band: got 0, expected a value in [1e-05, 10]"),
     ([FC + "dither.waveform=triangle"], "dither.waveform: got 'triangle', expected 'sine' or 'square'"),

@@ -124,7 +124,44 @@ class KnockerCompensationConfig(Section):
     interval_s: Annotated[float, between(1.0e-4, 10.0)] = 0.025
 
 
-FrictionKind = Literal["none", "coulomb", "dither", "knocker"]
+class StickCompensationConfig(Section):
+    """kind stick: the angle feedback doubled while the slider is stuck, and a pull-back at breakaway.
+
+    Stuck: the slider estimate stayed inside +-band for hold_s while the piston force passed
+    force_gate at some time in that spell (a slider at rest with no force on it is balanced, not
+    stuck). A stuck slider cannot move, so the extra angle gain cannot destabilise a slide: it
+    only builds the breakaway force sooner, with less drift. At the breakaway (the first sample
+    out of the band) the force is pulled back toward kick_ratio x the force it broke away at,
+    for kick_s, so the valve takes back the (Fs - Fc) excess at once instead of through tau.
+    """
+
+    # slider band [m], [10 um, 5 mm]: a few A/D steps (0.12 mm on the 12-bit, +-0.25 m pot) and
+    # the bristle's pre-sliding travel (Fs/k, 0.15 mm at 15 N)
+    band: Annotated[float, between(1.0e-5, 5.0e-3)] = 3.0e-4
+    # time inside the band before stuck [s], [0, 1]: whole periods (rounded, at least one)
+    hold_s: Annotated[float, between(0.0, 1.0)] = 0.05
+    # piston force A dp that makes a still slider stuck [N], [0, 100]
+    force_gate: Annotated[float, between(0.0, 100.0)] = 0.5
+    # while stuck, the angle and angle-rate gains are (1 + boost) times the feedback's own, [0, 10]
+    boost: Annotated[float, between(0.0, 10.0)] = 1.0
+    # the rate for the extra rate gain low-passed at this corner [Hz], (0, 100] (below half
+    # rate_hz, checked below): the estimate's noise
+    rate_cutoff_hz: Annotated[float, between(0.0, 100.0, lo_open=True)] = 8.0
+    # stuck-phase deadband on the extra (angle + rate) demand, in angle [rad], [0, 0.05]
+    deadband: Annotated[float, between(0.0, 0.05)] = 0.0
+    # pull-back at breakaway [V/N], [0, 10]; 0: none
+    kick_gain: Annotated[float, between(0.0, 10.0)] = 0.2
+    # pulled back toward this share of the breakaway force, [0, 1]
+    kick_ratio: Annotated[float, between(0.0, 1.0)] = 0.6
+    # pull-back length [s], [0, 1]: whole periods (rounded)
+    kick_s: Annotated[float, between(0.0, 1.0)] = 0.03
+    # the whole output low-passed at this corner [Hz], [0, 1000] (below half rate_hz); 0: not
+    # filtered. Above the pressure lag's 1.3 Hz corner the valve's voltage moves the force little
+    # and only adds valve std (and sound)
+    output_cutoff_hz: Annotated[float, between(0.0, 1000.0)] = 20.0
+
+
+FrictionKind = Literal["none", "coulomb", "dither", "knocker", "stick"]
 FRICTION_KINDS: tuple[str, ...] = get_args(FrictionKind)
 # keys of the feed-forward this section was before it had kinds: one line saying where they went
 RETIRED_FRICTION_KEYS = {
@@ -147,6 +184,7 @@ class FrictionCompensationConfig(Section):
     coulomb: CoulombCompensationConfig = CoulombCompensationConfig()
     dither: DitherCompensationConfig = DitherCompensationConfig()
     knocker: KnockerCompensationConfig = KnockerCompensationConfig()
+    stick: StickCompensationConfig = StickCompensationConfig()
 
     @model_validator(mode="before")
     @classmethod
@@ -197,6 +235,12 @@ class ControllerConfig(Section):
             raise ValueError(f"friction_compensation.dither.frequency_hz: got {fc.dither.frequency_hz}, "
                              f"expected below half rate_hz ({0.5 * self.rate_hz:g} Hz): the D/A writes "
                              "once a period")
+        st = fc.stick
+        for name in ("rate_cutoff_hz", "output_cutoff_hz"):
+            hz = getattr(st, name)
+            if fc.kind == "stick" and hz >= 0.5 * self.rate_hz:
+                raise ValueError(f"friction_compensation.stick.{name}: got {hz}, expected below half "
+                                 f"rate_hz ({0.5 * self.rate_hz:g} Hz): a filter sampled once a period")
         k = fc.knocker
         if fc.kind == "knocker" and not period * (1 - 1e-9) <= k.width_s < k.interval_s:
             raise ValueError(f"friction_compensation.knocker.width_s: got {k.width_s}, expected at least "

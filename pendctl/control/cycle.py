@@ -69,7 +69,8 @@ class ControlCycle:
         self.feedback = StateFeedback(self.report.K.ravel().tolist(), cfg.controller)
         # its output only while RUNNING (_command), reset on every arm, trip and reset
         self.friction = FrictionCompensator.from_config(
-            cfg, 1.0 / params.force_per_volt + self.feedback.dp_gain / params.A)
+            cfg, 1.0 / params.force_per_volt + self.feedback.dp_gain / params.A,
+            self.report.K.ravel().tolist(), params.A)
         self.valve = ValveOutput(cfg.valve)
         self.limits = LimitCheck(cfg.limits, cfg.controller.slider_reference)
         self.window = ArmingWindow(cfg.limits, self.period, cfg.controller.slider_reference)

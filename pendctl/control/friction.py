@@ -9,7 +9,10 @@ stick-slip limit cycle. The kinds the literature names for it, each a pure per-c
 - ``dither``: a sine or square wave on the valve command (the slider kept off its stiction);
 - ``knocker`` (Hagglund, "A friction compensator for pneumatic control valves", J. Process
   Control 12(8), 2002): every ``interval`` a pulse of ``width`` and ``amplitude`` in the
-  direction the command has moved since the previous pulse.
+  direction the command has moved since the previous pulse;
+- ``stick``: a switched structure (stick and slip as two plants): while the slider is stuck the
+  angle and angle-rate gains are raised, so the breakaway force builds before the pendulum has
+  drifted far, and at the breakaway the (Fs - Fc) excess is pulled back at once.
 
 The cycle calls :meth:`FrictionCompensator.update` only while RUNNING and
 :meth:`FrictionCompensator.reset` on every arm, trip and reset, so outside RUNNING the
@@ -24,6 +27,7 @@ import math
 from typing import Protocol
 
 from pendctl.config import Config, FrictionCompensationConfig
+from pendctl.config.controller import StickCompensationConfig
 
 
 class Kind(Protocol):
@@ -117,6 +121,81 @@ class Knocker:
         return out
 
 
+class StickSwitch:
+    """Stuck (the slider estimate inside +-``band`` for ``hold`` periods, and the piston force
+    past ``force_gate`` at some time in that spell): add ``-(ka q2 + kr q2'_lp)`` beyond the
+    deadband, ka and kr ``boost`` times the feedback's own angle and rate gains; at the first
+    sample out of the band, for ``kick`` periods, pull the force back toward ``kick_ratio`` x
+    the breakaway force at ``kick_gain`` V/N.
+
+    Stuck is told from the position, not from the Kalman velocity: while stuck that estimate
+    follows the model's prediction (about A dp / b), not the still slider. In the limit cycle of
+    plain LQR the slider creeps, sticks with the force at +Fc, and must then swing it through
+    the whole stiction band to -Fs while the pendulum drifts (README "Friction compensation").
+    """
+
+    __slots__ = ("_a", "_anchor", "_angle", "_area", "_band", "_count", "_dead", "_fb", "_gate",
+                 "_gated", "_hold", "_kick", "_kick_gain", "_kick_n", "_lp", "_rate", "_ratio", "_stuck",
+                 "_w", "_y")
+
+    def __init__(self, c: StickCompensationConfig, gain: list[float], area: float, period: float):
+        self._band, self._gate, self._area = c.band, c.force_gate, area
+        self._hold = max(1, round(c.hold_s / period))
+        self._angle, self._rate = c.boost * gain[2], c.boost * gain[3]
+        self._dead = c.deadband * abs(self._angle)
+        self._a = math.exp(-2.0 * math.pi * c.rate_cutoff_hz * period)
+        self._kick_gain, self._ratio = c.kick_gain, c.kick_ratio
+        self._kick_n = round(c.kick_s / period)
+        self._lp = math.exp(-2.0 * math.pi * c.output_cutoff_hz * period)  # 1.0 when off: see step
+        self.reset()
+
+    def reset(self) -> None:
+        self._anchor = math.nan  # the slider position the band is around (NaN: none yet)
+        self._count = 0  # periods inside the band
+        self._stuck = False
+        self._gated = False  # the force passed force_gate in this stuck spell
+        self._kick = 0  # pull-back periods left
+        self._fb = 0.0  # the force at the last breakaway [N]
+        self._w = 0.0  # the low-passed rate [rad/s]
+        self._y = 0.0  # the low-passed output [V]
+
+    def step(self, x: list[float], u: float) -> float:
+        out = self._demand(x)
+        a = self._lp
+        if a == 1.0:  # output_cutoff_hz 0: unfiltered
+            return out
+        self._y = a * self._y + (1.0 - a) * out
+        return self._y
+
+    def _demand(self, x: list[float]) -> float:
+        self._w = self._a * self._w + (1.0 - self._a) * x[3]
+        was = self._stuck
+        q, f = x[0], self._area * x[4]
+        if not abs(q - self._anchor) <= self._band:  # NaN anchor: the first sample anchors
+            self._anchor, self._count, self._stuck = q, 0, False
+        else:
+            self._count += 1
+            self._stuck = self._count >= self._hold
+        if self._stuck:
+            self._gated = self._gated or abs(f) > self._gate
+            self._kick = 0
+            if not self._gated:
+                return 0.0
+            e = self._angle * x[2] + self._rate * self._w
+            if abs(e) <= self._dead:
+                return 0.0
+            return -(e - math.copysign(self._dead, e))
+        if was and self._gated:  # the breakaway
+            self._kick, self._fb = self._kick_n, f
+        self._gated = False
+        if self._kick > 0:
+            self._kick -= 1
+            excess = f - self._ratio * self._fb
+            if excess * self._fb > 0.0:
+                return -self._kick_gain * excess
+        return 0.0
+
+
 class FrictionCompensator:
     """The configured kind, bounded to +-``limit`` volts; 0 for a NaN."""
 
@@ -130,7 +209,9 @@ class FrictionCompensator:
         self.last = 0.0  # the last output [V] (0 after a reset)
 
     @classmethod
-    def from_config(cls, cfg: Config, volts_per_newton: float) -> FrictionCompensator:
+    def from_config(cls, cfg: Config, volts_per_newton: float, gain: list[float],
+                    area: float) -> FrictionCompensator:
+        """``gain``: the state feedback's K (SI); ``area``: the design's piston area [m^2]."""
         fc: FrictionCompensationConfig = cfg.controller.friction_compensation
         period = 1.0 / cfg.controller.rate_hz
         kind: Kind
@@ -142,6 +223,8 @@ class FrictionCompensator:
         elif fc.kind == "knocker":
             k = fc.knocker
             kind = Knocker(k.amplitude, k.width_s, k.interval_s, period)
+        elif fc.kind == "stick":
+            kind = StickSwitch(fc.stick, gain, area, period)
         else:
             kind = NoCompensation()
         limit = fc.limit_share * (cfg.valve.max_voltage - cfg.valve.min_voltage)
