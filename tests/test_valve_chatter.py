@@ -76,6 +76,33 @@ def test_the_limit_is_more_than_max_valve_swings_in_the_window_edge_inclusive():
     assert not w.command(HIGH, math.nextafter(1.1, 2.0))  # just past the window: the 1st fell out
 
 
+def test_a_fresh_watch_has_touched_no_rail_yet():
+    """The first rail after construction is no swing, whichever rail it is (as after a clear)."""
+    w = watch(limit=1)
+    assert not w.command(HIGH, 0.0)  # first rail: no swing
+    assert not w.command(LOW, 0.01)  # one swing: not more than 1
+    assert w.command(HIGH, 0.02)
+
+
+def test_between_the_rails_is_no_rail_whichever_was_touched_last():
+    w = watch(limit=1)
+    for k in range(50):  # high, middle, high, middle, ...: never the other rail
+        assert not w.command(HIGH if k % 2 == 0 else MID, k * 0.005)
+    w = watch(limit=1)
+    for k in range(50):
+        assert not w.command(LOW if k % 2 == 0 else MID, k * 0.005)
+
+
+def test_the_band_is_a_share_of_the_span_not_of_the_top_voltage():
+    """A 1-9 V valve span: the bands are 0.4 V wide, [1, 1.4] and [8.6, 9]."""
+    w = ValveSwingWatch(1, 1.0, 1.0, 9.0)
+    assert not w.command(math.nextafter(1.4, 9.0), 0.0)  # just above the low band: no rail
+    assert not w.command(8.6, 0.01)  # the high band's edge: a rail (the first)
+    assert not w.command(math.nextafter(1.4, 9.0), 0.02)
+    assert not w.command(1.4, 0.03)  # the low band's edge: a swing (1)
+    assert w.command(8.6, 0.04)  # a second one: trips
+
+
 def test_slow_swings_never_trip_and_clear_forgets_the_rail():
     w = watch(limit=2, window=1.0)
     w.command(LOW, 0.0)

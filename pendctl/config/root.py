@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import model_validator
@@ -84,11 +85,11 @@ class Config(Section):
                 f"{int(MAX_BLIND_S / period + 1e-9)} at controller.rate_hz {self.controller.rate_hz:g} "
                 f"(that many blind cycles in a row is {MAX_BLIND_S * 1e3:g} ms without control)"
             )
-        periods = lim.valve_swing_window_s * self.controller.rate_hz
-        if lim.max_valve_swings >= periods - 1e-9:
+        periods = math.floor(lim.valve_swing_window_s * self.controller.rate_hz + 1e-9)
+        if lim.max_valve_swings >= periods:
             raise ValueError(
                 f"limits.max_valve_swings: got {lim.max_valve_swings}, expected fewer than the "
-                f"{periods:g} periods in limits.valve_swing_window_s {lim.valve_swing_window_s:g} s at "
+                f"{periods} periods in limits.valve_swing_window_s {lim.valve_swing_window_s:g} s at "
                 f"controller.rate_hz {self.controller.rate_hz:g} (a swing takes at least one period: "
                 "the trip could never fire)"
             )
