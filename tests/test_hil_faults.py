@@ -180,6 +180,33 @@ def test_angle_wire_break_trips_within_two_cycles(hil):
     valve_holds_null(sd, rec, rec.dac_after(brk)[n - 1])
 
 
+# ---------------------------------------------------------------------------- 3b. valve chatter
+def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(hil):
+    """The truth the daemon has not met before: the pneumatic drive with 5 ms of I/O delay. The
+    shipped loop slams 0-10 V there (40 swings a second); the daemon trips valve_chatter on the
+    fifth swing within a second, says so in status and in one trip event, and writes the null."""
+    sd, d = hil.lockstep(simdaq_args=("--set", "rig.drive=pneumatic", "--set", "rig.delay_s=0.005"))
+    t = sd.wait_sim(1.0)
+    sd.ctl(cmd="flick", dw=0.5)
+    st = d.wait_state("FAULT", 20)
+    assert st["trip"]["reason"] == "valve_chatter", st["trip"]
+    assert st["trip"]["values"]["swings"] == 5 and st["trip"]["values"]["window_s"] == 1.0
+    rec = sd.record()
+    flick = rec.events("flick")[-1]
+    assert flick["t_sim_s"] - t < 0.1
+    tripped = next(r for r in rec.dac_after(flick) if at_null(r["valve_v"]))
+    assert tripped["t_sim_s"] - flick["t_sim_s"] < 1.0  # within a second of simulated time
+    swung = [r["valve_v"] for r in rec.dac_after(flick) if r["t_sim_s"] < tripped["t_sim_s"]]
+    assert min(swung) < 0.5 and max(swung) > 9.5  # it did slam between the rails
+    valve_holds_null(sd, rec, tripped)
+    r = d.cli("stop")
+    assert r.returncode == 0, r.stderr
+    assert d.wait(15) == 0
+    trips = [e for e in d.events() if e.get("event") == "trip"]
+    assert [e["reason"] for e in trips] == ["valve_chatter"], trips
+    assert at_null(sd.truth()["valve_v"])
+
+
 # ---------------------------------------------------------------------------- 4. DRDY stuck
 def test_drdy_stuck_is_a_typed_timeout_a_trip_and_no_hang(hil):
     sd, d = hil.lockstep()
