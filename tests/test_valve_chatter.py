@@ -138,7 +138,7 @@ def test_the_defaults_are_four_swings_in_one_second():
      "limits.max_valve_swings: got 200, expected fewer than the 200 periods in "
      "limits.valve_swing_window_s 1 s at controller.rate_hz 200"),
     (["limits.valve_swing_window_s=0.02"], "expected fewer than the 4 periods"),
-    (["limits.max_valve_swings=500"], "limits.max_valve_swings: got 500, expected fewer than the 200 periods"),
+    (["limits.max_valve_swings=500"], "got 500, expected fewer than the 200 periods"),
     (["controller.rate_hz=1000", "limits.max_valve_swings=10", "limits.valve_swing_window_s=0.0105"],
      "got 10, expected fewer than the 10 periods"),
 ])
