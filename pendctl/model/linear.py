@@ -35,3 +35,40 @@ def linearise(p: PlantParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     C = np.zeros((3, 5))
     C[0, 0] = C[1, 2] = C[2, 4] = 1.0
     return A, B, C
+
+
+# the pneumatic drive's states, in PneumaticPlant.derivative's order without the friction z
+PNEUMATIC_STATES = ("q1", "q1'", "q2", "q2'", "pA", "pB", "spool", "spool'")
+_PN_INDEX = (0, 1, 2, 3, 5, 6, 7, 8)  # of derivative()'s [q1, v1, q2, w2, z, pA, pB, x, x']
+_PN_STEP = (1e-6, 1e-6, 1e-7, 1e-6, 0.0, 1.0, 1.0, 1e-6, 1e-3)  # central-difference steps, SI
+
+
+def linearise_pneumatic(plant, q1: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of a :class:`~pendctl.model.pneumatic.PneumaticPlant` about rest at the null:
+    slider at q1, pendulum upright, both chambers at the null pressure, spool centred.
+
+    x = PNEUMATIC_STATES (absolute chamber pressures), u = V - null, y = [q1, q2, pA - pB]: the
+    small-signal truth the controller meets on that drive (central differences of its own
+    right-hand side; build the plant with friction off, stick friction has no linearisation).
+    """
+    p0 = plant.null_pressure + plant.pneumatic.atmosphere
+    s0 = np.array([q1, 0.0, 0.0, 0.0, 0.0, p0, p0, 0.0, 0.0])
+    n = len(_PN_INDEX)
+    A, B = np.zeros((n, n)), np.zeros((n, 1))
+    idx = list(_PN_INDEX)
+
+    def f(s: np.ndarray, u: float) -> np.ndarray:
+        return np.asarray(plant.derivative(tuple(s), u))[idx]
+
+    for j, i in enumerate(_PN_INDEX):
+        h = _PN_STEP[i]
+        sp, sm = s0.copy(), s0.copy()
+        sp[i] += h
+        sm[i] -= h
+        A[:, j] = (f(sp, 0.0) - f(sm, 0.0)) / (2.0 * h)
+    du = 1e-4  # [V], well inside the fine-metering region
+    B[:, 0] = (f(s0, du) - f(s0, -du)) / (2.0 * du)
+    C = np.zeros((3, n))
+    C[0, 0] = C[1, 2] = 1.0
+    C[2, 4], C[2, 5] = 1.0, -1.0
+    return A, B, C
