@@ -169,6 +169,9 @@ controller:
     kd: 6.0            # [V/(rad/s)]
   gain: null           # explicit K, 5 numbers [V/m, V/(m/s), V/rad, V/(rad/s), V/Pa]; replaces the design
   slider_reference: 0.0  # slider set-point from the stroke centre [m]
+  output_limit: null   # bound on the feedback's command from the null [V]; null = none. A valve whose
+                       # flow gain grows past a fine-metering region needs it (the pneumatic rig: 1.5;
+                       # README "The pneumatic drive and I/O delay"); the first-order rig's valve does not
   friction_compensation:
     # Added to the feedback's command while RUNNING only (never outside it), at most limit_share
     # of the valve span either way. README "Friction compensation" tabulates every kind

@@ -216,6 +216,12 @@ class ControllerConfig(Section):
     # slider set-point from stroke centre [m], [-2.5, 2.5]: half the longest stroke (also inside
     # limits.stroke with the capture window around it, checked across sections)
     slider_reference: Annotated[float, between(-2.5, 2.5)] = 0.0
+    # bound on the feedback's command from the null [V], (0, 5]; null = none (the valve's rails).
+    # For a valve whose flow gain grows past a fine-metering region around the null: the design
+    # model (1) is its small-signal fit, and a loop that drives it past that region meets a flow
+    # gain ~20x the model's and chatters rail to rail (README "The pneumatic drive and I/O
+    # delay"). The estimator is fed the bounded command, the one the valve gets
+    output_limit: Annotated[float, between(0.0, 5.0, lo_open=True)] | None = None
     friction_compensation: FrictionCompensationConfig = FrictionCompensationConfig()
 
     @model_validator(mode="after")
