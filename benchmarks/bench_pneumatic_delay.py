@@ -16,7 +16,9 @@
    And (1) fitted to steps of growing amplitude: the gain a lab identification would see.
 4. The closed-loop grid (pendctl.simulate, the one control path): 0.5 and 1 rad/s flicks at
    2 s, both signs, seeds 1-2, 0 and 3 N Coulomb friction, on those rigs, without and with
-   controller.output_limit; valve std from 4 s to the end (8 s runs), trips. Prints; not a test.
+   controller.output_limit; valve std from 4 s to the end (8 s runs), trips by reason (the
+   valve_chatter trip stops the chatter at the null; --set limits.max_valve_swings=199 turns it
+   off to measure the chatter). Prints; not a test.
 """
 
 from __future__ import annotations
@@ -186,16 +188,18 @@ def section_grid(common: list[str], limits: list[str]) -> None:
     for name, sets in grid.items():
         cells = []
         for lim, fc in itertools.product(limits, (0.0, 3.0)):
-            std, ang, trips = 0.0, 0.0, 0
+            std, ang, trips = 0.0, 0.0, {}
             for flick, seed in itertools.product(FLICKS, (1, 2)):
                 r = run(common, [*sets, f"controller.output_limit={lim}"], fc, flick, seed)
                 if r.trip is not None:
-                    trips += 1
+                    trips[r.trip["reason"]] = trips.get(r.trip["reason"], 0) + 1
                     continue
                 t, v = r.column("t_s"), r.column("valve_v")
                 std = max(std, float(v[t >= STEADY_FROM_S].std()))
                 ang = max(ang, math.degrees(float(np.abs(r.column("angle_rad")).max())))
-            cells.append(f"{std:.2f} / {ang:.2f}" + (f", {trips} trips" if trips else ""))
+            tripped = ", ".join(f"{n} {why}" for why, n in trips.items())
+            held = f"{std:.2f} / {ang:.2f}" if sum(trips.values()) < len(FLICKS) * 2 else "-"
+            cells.append(held + (f", trips: {tripped}" if trips else ""))
         print(f"| {name} | " + " | ".join(cells) + " |")
 
 
@@ -234,9 +238,9 @@ def plot(out: Path, fr: dict, edges: dict, common: list[str]) -> None:
     ax[0].set_xlabel("command amplitude about the null [V]")
     ax[0].set_ylabel("flow gain / small-signal gain (describing function)")
     ax[0].grid(True, alpha=0.3)
-    for lim, label in (("null", "controller.output_limit null (shipped)"),
-                       ("1.5", "controller.output_limit 1.5 V")):
-        sets = ["rig.delay_s=0.005", f"controller.output_limit={lim}"]
+    for lim, label in (("null", "output_limit null (shipped), valve_chatter trip off"),
+                       ("1.5", "output_limit 1.5 V")):
+        sets = ["rig.delay_s=0.005", f"controller.output_limit={lim}", "limits.max_valve_swings=199"]
         r = run(common, sets, 0.0, 0.5, 1)
         t = r.column("t_s")
         sel = (t > 1.9) & (t < 2.6)

@@ -35,8 +35,11 @@ def _valve_after(sets: list[str], flick: float = 0.5, duration: float = 4.0, aft
 
 def test_pneumatic_with_5_ms_delay_chatters_unbounded_and_is_quiet_with_output_limit():
     """The reported case: 5 ms of I/O delay, a 0.5 rad/s flick. Unbounded, the valve swings
-    rail to rail; bounded to 1.5 V about the null it stays quiet and the pendulum up."""
-    r0, v0 = _valve_after(["rig.delay_s=0.005"])
+    rail to rail (the valve_chatter trip stops it; with the trip off it runs on); bounded to
+    1.5 V about the null it stays quiet and the pendulum up, no trip."""
+    r, _ = _valve_after(["rig.delay_s=0.005"])
+    assert r.trip is not None and r.trip["reason"] == "valve_chatter"
+    r0, v0 = _valve_after(["rig.delay_s=0.005", "limits.max_valve_swings=199"])
     assert r0.trip is None
     assert v0.std() > 3.0 and v0.min() < 0.5 and v0.max() > 9.5  # 0-10 V, the chatter
     r1, v1 = _valve_after(["rig.delay_s=0.005", "controller.output_limit=1.5"])
