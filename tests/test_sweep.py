@@ -445,6 +445,13 @@ def test_batch_is_the_one_path_with_the_other_estimator_and_wrong_sensors():
     assert seen["held"] + seen["fell"] == 8
 
 
+def test_batch_is_the_one_path_with_the_feedback_bounded():
+    varies = ["rig.K=x0.6:1.4:3", "rig.delay_s=0:0.04:3", "rig.friction.coulomb=0:10:3"]
+    seen = _batch_against_one_path(["controller.output_limit=1.5", "rig.friction.static=15"], varies,
+                                   flicks=((1.0, 1.0),))
+    assert seen["held"] >= 3 and seen["fell"] >= 3, seen  # the bound binds: some cases lose it
+
+
 def test_batch_is_the_one_path_through_pressure_and_rail_trips():
     seen = _batch_against_one_path([], ["rig.chamber_mean_pressure=0:8.2e5:5",
                                         "rig.sensors.angle.offset=0:4.97:3"], flicks=((0.7, 0.6),))

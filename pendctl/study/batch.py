@@ -17,7 +17,8 @@ What it mirrors, and nothing else (:func:`unsupported` says why a case is not):
   arrives), the spool lag ``rig.spool_cutoff_hz``, the rig's own sensor scale, offset and
   noise (numpy's default_rng drawn in the rig's blocks of 4096), the 12-bit A/D;
 - the controller: the template cycle's sensor map, Kalman or filtered-derivative
-  estimator (with its low-pass), plain state feedback (``controller.friction_compensation.kind:
+  estimator (with its low-pass), plain state feedback with its ``controller.output_limit``
+  (``controller.friction_compensation.kind:
   none``; a compensator's cases run on the one path), the D/A quantised valve, and the supervisor:
   sensor rails (a trip while RUNNING or on a pressure channel, "not armable" on the slider
   or angle in IDLE), non-finite estimate, pressures, stroke and angle, the valve's
@@ -474,7 +475,7 @@ class _Cycle:
             self.d_a = (est._d1._a, est._d2._a)
             self.d_inv_t = (est._d1._inv_t, est._d2._inv_t)
         fb = cy.feedback
-        self.k, self.ref = fb._k, fb._ref
+        self.k, self.ref, self.u_limit = fb._k, fb._ref, fb._limit
         va = cy.valve
         self.v_lo, self.v_hi, self.lsb, self.dac_min, self.null = va._lo, va._hi, va._lsb, va._vmin_dac, \
             va.null
@@ -538,6 +539,8 @@ class _Cycle:
     def _command(self, x: np.ndarray) -> np.ndarray:
         k = self.k
         u = -(k[0] * (x[0] - self.ref) + k[1] * x[1] + k[2] * x[2] + k[3] * x[3] + k[4] * x[4])
+        if self.u_limit != math.inf:  # controller.output_limit (NaN passes, as StateFeedback's)
+            u = np.clip(u, -self.u_limit, self.u_limit)
         wanted = self.null + u
         wanted = np.where(wanted != wanted, self.null, wanted)
         pos = (wanted - self.dac_min) / self.lsb + 0.5
