@@ -17,8 +17,9 @@
 4. The closed-loop grid (pendctl.simulate, the one control path): 0.5 and 1 rad/s flicks at
    2 s, both signs, seeds 1-2, 0 and 3 N Coulomb friction, on those rigs, without and with
    controller.output_limit; valve std from 4 s to the end (8 s runs), trips by reason (the
-   valve_chatter trip stops the chatter at the null; --set limits.max_valve_swings=199 turns it
-   off to measure the chatter). Prints; not a test.
+   valve_chatter trip stops the chatter at the null; --set limits.max_valve_swings=199, which
+   only a swing on every period would exceed, lets the chatter run to be measured). Prints; not
+   a test.
 """
 
 from __future__ import annotations

@@ -175,8 +175,8 @@ controller:
   friction_compensation:
     # Added to the feedback's command while RUNNING only (never outside it), at most limit_share
     # of the valve span either way. README "Friction compensation" tabulates every kind
-    # on 0-10 N of Coulomb friction. None meets issue 11's goal past 2 N; stick halves plain
-    # LQR's limit cycle for a slightly louder valve; the default stays none (README says why).
+    # on 0-10 N of Coulomb friction. None meets issue 11's goal past 2 N; stick cuts plain LQR's
+    # limit cycle by about 40 % for a slightly louder valve; the default stays none (README says why).
     kind: none           # none | coulomb | dither | knocker | stick
     limit_share: 0.1     # bound on the compensator's output, share of valve max - min (0.1: +-1 V)
     coulomb:             # kind coulomb: force tanh(v / velocity_band) in the sign of the slider velocity

@@ -187,7 +187,8 @@ def _volts(cyc, q1=0.0, q2=0.0):
 @pytest.mark.parametrize("kind", FRICTION_KINDS)
 def test_the_compensator_writes_nothing_but_the_null_outside_running(kind):
     # the synthetic angle below swings the command between the rails faster than any loop
-    # would: the valve-chatter trip is off here (tests/test_valve_chatter.py has it)
+    # would: the valve-chatter trip is let be here at 199 swings a second, a swing on every
+    # period (tests/test_valve_chatter.py has it)
     cfg = load(*KIND_SETS[kind], "limits.arm_hold_s=0.1", "limits.max_valve_swings=199")
     cyc = ControlCycle(cfg)
     null = cyc.valve.null

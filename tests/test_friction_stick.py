@@ -115,6 +115,24 @@ def test_reset_forgets_the_anchor_the_stick_and_the_filters():
     assert s.step(x(q2=0.01, w2=0.3, dp=PUSHED), 0.0) == 0.0  # re-anchored, filters at rest
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e307])
+def test_one_bad_estimate_is_forgotten_at_the_next_good_one(bad):
+    s = StickSwitch(StickCompensationConfig(), GAIN, AREA, T)  # the shipped 20 Hz output filter
+    good = [s.step(x(q2=0.01, w2=0.3, dp=PUSHED), 0.0) for _ in range(40)]
+    assert s.step([0.0, 0.0, bad, bad, bad], 0.0) == 0.0
+    after = [s.step(x(q2=0.01, w2=0.3, dp=PUSHED), 0.0) for _ in range(40)]
+    assert after == good  # from rest again, exactly as the first time
+
+
+def test_a_tiny_output_corner_is_a_nearly_frozen_filter_not_none():
+    """1e-15 Hz passes validation; exp() rounds its pole to 1.0, so the output stays at rest,
+    not the unfiltered demand that output_cutoff_hz 0 gives."""
+    tiny, off = switch(output_cutoff_hz=1e-15), switch(output_cutoff_hz=0.0)
+    for _ in range(20):
+        a, b = tiny.step(x(q2=0.01, dp=PUSHED), 0.0), off.step(x(q2=0.01, dp=PUSHED), 0.0)
+    assert a == 0.0 and b == pytest.approx(-GAIN[2] * 0.01)
+
+
 def test_the_cycle_builds_it_from_the_design_gain():
     cfg = load_config(CONFIG, ["controller.friction_compensation.kind=stick"]).config
     cyc = ControlCycle(cfg)
@@ -148,7 +166,7 @@ def test_at_2_n_it_meets_the_goal_where_plain_lqr_does_not(dw):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("drive", ["first_order", "pneumatic"])
-def test_it_halves_plain_lqrs_limit_cycle_at_10_n_on_both_drives(drive):
+def test_it_cuts_plain_lqrs_limit_cycle_by_a_quarter_or_more_at_10_n_on_both_drives(drive):
     plain = worst([goal_case([*friction_sets(10.0), f"rig.drive={drive}"], dw=dw, seed=1, after_s=20.0)
                    for dw in (0.5, -0.5)])
     stick = worst([_goal(10.0, dw, drive, 20.0) for dw in (0.5, -0.5)])

@@ -450,8 +450,8 @@ def test_bang_bang_valve_record_replayed_within_bounds_of_solve_ivp():
     (a closed-loop comparison there measures the loop's sensitivity, an A/D step flipping,
     not the integrator): replay that valve record open loop, 5 ms holds, through both, the
     pendulum hanging (upright it would fall without the loop)."""
-    # the valve-chatter trip would stop that loop within a second: off here (199 swings in 1 s
-    # cannot happen at 200 Hz), the record is the point
+    # the valve-chatter trip would stop that loop within a second: 199 swings in 1 s (a swing on
+    # every period at 200 Hz) lets it run here, the record is the point
     rec = _closed_loop(200.0, overrides=(*PRE_RETUNE, "limits.max_valve_swings=199"))
     volts = rec.column("valve_v")
     assert np.ptp(volts[rec.column("t_s") > 1.0]) > 9.0  # it is the slamming record

@@ -137,7 +137,7 @@ def test_the_defaults_are_four_swings_in_one_second():
     (["limits.max_valve_swings=200"],
      "limits.max_valve_swings: got 200, expected fewer than the 200 periods in "
      "limits.valve_swing_window_s 1 s at controller.rate_hz 200"),
-    (["limits.valve_swing_window_s=0.02"], "expected fewer than the 4 periods"),
+    (["limits.valve_swing_window_s=0.02"], "got 4, expected fewer than the 4 periods"),
     (["limits.max_valve_swings=500"], "got 500, expected fewer than the 200 periods"),
     (["controller.rate_hz=1000", "limits.max_valve_swings=10", "limits.valve_swing_window_s=0.0105"],
      "got 10, expected fewer than the 10 periods"),
@@ -150,8 +150,19 @@ def test_bad_values_are_one_line_naming_the_key(sets, needle):
 
 
 def test_the_largest_limit_that_can_still_fire_is_accepted():
-    cfg = load_config(CONFIG, ["limits.max_valve_swings=199"]).config
-    assert cfg.limits.max_valve_swings == 199
+    """A swing on every period: limit + 1 swings span limit periods. One period fewer than the
+    window holds fires for sure; a limit of the window's periods would fire only with the last
+    swing exactly on the window's edge, a float comparison, so it is refused."""
+    for sets, limit in ((["limits.max_valve_swings=199"], 199),
+                        (["controller.rate_hz=1000", "limits.max_valve_swings=9",
+                          "limits.valve_swing_window_s=0.0105"], 9),
+                        (["limits.valve_swing_window_s=0.02", "limits.max_valve_swings=3"], 3)):
+        cfg = load_config(CONFIG, sets).config
+        assert cfg.limits.max_valve_swings == limit
+        period, window = 1.0 / cfg.controller.rate_hz, cfg.limits.valve_swing_window_s
+        w = ValveSwingWatch(limit, window, 0.0, 10.0)
+        fired = [w.command(LOW if k % 2 else HIGH, k * period) for k in range(limit + 2)]
+        assert fired.index(True) == limit + 1, fired  # the swing every period fires it
 
 
 # ---------------------------------------------------------------------- on the one path
@@ -191,15 +202,44 @@ def test_a_healthy_recovery_from_a_large_flick_never_touches_both_rails(drive, f
     assert swings_of(r.column("valve_v")) == 0
 
 
-def test_a_trip_reset_and_rearm_starts_counting_afresh():
-    cfg = load_config(CONFIG).config
-    cyc = ControlCycle(cfg)
-    cyc.state = "RUNNING"
-    cyc.swings.command(LOW, 0.0)
-    for k in range(1, 6):
-        cyc.swings.command(HIGH if k % 2 else LOW, k * 0.01)
-    cyc.trip("valve_chatter", {})
-    assert cyc.swings._side == 0 and cyc.swings._times.tolist() == [-math.inf] * 5
+def _dirty(w: ValveSwingWatch) -> None:
+    """Two swings on record and the high rail touched last."""
+    w.command(LOW, 0.0)
+    w.command(HIGH, 0.01)
+    w.command(LOW, 0.02)
+    w.command(HIGH, 0.03)
+    assert w._side == 1 and sum(t > -math.inf for t in w._times) == 3
+
+
+def _clean(w: ValveSwingWatch) -> bool:
+    return w._side == 0 and all(t == -math.inf for t in w._times)
+
+
+def test_every_way_into_and_out_of_running_starts_counting_afresh():
+    """A trip, a reset, an arm and an experiment's start each forget the swings before them:
+    the count is about one stretch of RUNNING (end_experiment goes to IDLE without a clear, so
+    the next start must clear)."""
+    cyc = ControlCycle(load_config(CONFIG, ["limits.arm_hold_s=0"]).config)
+    volts = cyc.sensors.to_volts(0.0, 0.0, 3e5, 3e5)
+    cyc.step(volts, 0.0)  # held in the window for 0 s: armed at once
+    assert cyc.state == "RUNNING" and _clean(cyc.swings)  # the arming command is near the null
+    _dirty(cyc.swings)
+    cyc.trip("test", {})
+    assert _clean(cyc.swings)
+    _dirty(cyc.swings)
+    assert cyc.reset() and _clean(cyc.swings)
+    _dirty(cyc.swings)
+    cyc.step(volts, 0.1)  # IDLE -> RUNNING through the window
+    assert cyc.state == "RUNNING" and _clean(cyc.swings)
+
+    from pendctl.ident.experiments import Experiment
+
+    cyc = ControlCycle(load_config(CONFIG, ["ident.bring_up=true"]).config)
+    cyc.step(volts, 0.0)
+    _dirty(cyc.swings)
+    exp = Experiment("drive", cyc.period, 0.0, np.zeros(400), watch_angle=False)
+    assert cyc.start_experiment(exp) == "" and cyc.state == "RUNNING"
+    assert _clean(cyc.swings)
 
 
 def test_the_batch_sweep_engine_trips_where_the_one_path_does():

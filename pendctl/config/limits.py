@@ -48,11 +48,12 @@ class LimitsConfig(Section):
     overrun_window_s: Annotated[float, between(0.0, 60.0, lo_open=True)] = 1.0  # [s], (0, 60]
     # valve chatter trips "valve_chatter": more than this many rail-to-rail swings of the command
     # (from within 5 % of the span of one rail to within 5 % of the other) in valve_swing_window_s
-    # while the feedback runs. A loop that has lost its margin on its rig slams the valve 0-10 V:
-    # 40 swings a second at 20 Hz (the pneumatic drive with 5 ms of delay), 5-10 a second at
-    # 3-5 Hz with the pendulum swinging 3-15 deg (35-50 ms of delay). A healthy recovery made
-    # none, from every flick up to the stroke trip on both drives (README "Safety"). [1, 10000]
-    # (root.py: also fewer than the window's periods, or it could never trip)
+    # while RUNNING (the feedback or a bring-up experiment). A loop that has lost its margin on
+    # its rig slams the valve 0-10 V: 40 swings a second at 20 Hz (the pneumatic drive with 5 ms
+    # of delay), 5-10 a second at 3-5 Hz with the pendulum swinging 3-15 deg (35-50 ms of delay).
+    # A healthy recovery made none, from every flick up to the stroke trip on both drives (README
+    # "Safety"). [1, 10000] (root.py: also fewer than the window's periods, or it could fire only
+    # on a swing every period)
     max_valve_swings: Annotated[int, Field(ge=1, le=10000)] = 4
     valve_swing_window_s: Annotated[float, between(0.0, 60.0, lo_open=True)] = 1.0  # [s], (0, 60]
 

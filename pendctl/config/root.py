@@ -91,7 +91,7 @@ class Config(Section):
                 f"limits.max_valve_swings: got {lim.max_valve_swings}, expected fewer than the "
                 f"{periods} periods in limits.valve_swing_window_s {lim.valve_swing_window_s:g} s at "
                 f"controller.rate_hz {self.controller.rate_hz:g} (a swing takes at least one period: "
-                "the trip could never fire)"
+                "more would need one every period, the last exactly on the window's edge)"
             )
         fc, valve = self.controller.friction_compensation, self.valve
         bound = fc.limit_share * (valve.max_voltage - valve.min_voltage)

@@ -134,9 +134,9 @@ class StickSwitch:
     the whole stiction band to -Fs while the pendulum drifts (README "Friction compensation").
     """
 
-    __slots__ = ("_a", "_anchor", "_angle", "_area", "_band", "_count", "_dead", "_fb", "_gate",
-                 "_gated", "_hold", "_kick", "_kick_gain", "_kick_n", "_lp", "_rate", "_ratio", "_stuck",
-                 "_w", "_y")
+    __slots__ = ("_a", "_anchor", "_angle", "_area", "_band", "_count", "_dead", "_fb", "_filtered",
+                 "_gate", "_gated", "_hold", "_kick", "_kick_gain", "_kick_n", "_lp", "_rate", "_ratio",
+                 "_stuck", "_w", "_y")
 
     def __init__(self, c: StickCompensationConfig, gain: list[float], area: float, period: float):
         self._band, self._gate, self._area = c.band, c.force_gate, area
@@ -146,7 +146,8 @@ class StickSwitch:
         self._a = math.exp(-2.0 * math.pi * c.rate_cutoff_hz * period)
         self._kick_gain, self._ratio = c.kick_gain, c.kick_ratio
         self._kick_n = round(c.kick_s / period)
-        self._lp = math.exp(-2.0 * math.pi * c.output_cutoff_hz * period)  # 1.0 when off: see step
+        self._filtered = c.output_cutoff_hz > 0.0  # 0: off (a tiny corner is a nearly frozen filter)
+        self._lp = math.exp(-2.0 * math.pi * c.output_cutoff_hz * period)
         self.reset()
 
     def reset(self) -> None:
@@ -161,11 +162,15 @@ class StickSwitch:
 
     def step(self, x: list[float], u: float) -> float:
         out = self._demand(x)
-        a = self._lp
-        if a == 1.0:  # output_cutoff_hz 0: unfiltered
-            return out
-        self._y = a * self._y + (1.0 - a) * out
-        return self._y
+        if self._filtered:
+            a = self._lp
+            out = self._y = a * self._y + (1.0 - a) * out
+        if not math.isfinite(out + self._w + self._fb):
+            # a non-finite or overflowing estimate (the cycle trips on one first; this is for
+            # any other caller): start again from rest rather than carry it in the filters
+            self.reset()
+            return 0.0
+        return out
 
     def _demand(self, x: list[float]) -> float:
         self._w = self._a * self._w + (1.0 - self._a) * x[3]
