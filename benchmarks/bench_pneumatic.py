@@ -30,6 +30,7 @@ from pendctl.config import load_config  # noqa: E402
 from pendctl.model import Plant, PlantParams  # noqa: E402
 from pendctl.model.pneumatic import PneumaticParams, PneumaticPlant  # noqa: E402
 from pendctl.model.pneumatic_response import (  # noqa: E402
+    CALIBRATION_LEVELS,
     HOLDS,
     air_spring_hz,
     calibrate,
@@ -92,7 +93,8 @@ def tables() -> None:
     p = PlantParams.from_config(cfg)
     p_fric = PlantParams.from_config(load_config(CONFIG).config)
     pn = PneumaticParams()
-    print("\nsmall-signal fit of (1), +-0.2 V square wave (2 s period, 8 s) at mid-stroke, 6 bar;"
+    print("\nsmall-signal fit of (1), +-0.05 V (calibrate's) and +-0.2 V square waves (2 s period, 8 s) at "
+          "mid-stroke, 6 bar;"
           f" the paper: tau = {p.tau} s, K = {p.K:.3g} Pa/V")
     print(f"{'hold':>8} {'friction':>9} {'tau [s]':>8} {'K [Pa/V]':>9} {'tau/0.12':>9} {'K/1.1e5':>8} "
           f"{'VAF':>7}")
@@ -100,9 +102,10 @@ def tables() -> None:
         for fric, params in (("off", p), ("on", p_fric)):
             if hold == "blocked" and fric == "on":
                 continue
-            f = small_signal_fit(params, pn, hold)
-            print(f"{hold:>8} {fric:>9} {f.tau:8.3f} {f.K:9.3g} {f.tau / p.tau:9.2f} {f.K / p.K:8.2f} "
-                  f"{f.vaf:7.4f}")
+            for levels in (CALIBRATION_LEVELS, (0.2, -0.2)):
+                f = small_signal_fit(params, pn, hold, levels=levels)
+                print(f"{hold:>8} {fric:>9} {f.tau:8.3f} {f.K:9.3g} {f.tau / p.tau:9.2f} {f.K / p.K:8.2f} "
+                      f"{f.vaf:7.4f}  +-{levels[0]:g} V")
     print("\nby supply pressure (gauge), mid-stroke, friction off")
     print(f"{'supply':>7} {'loop tau':>9} {'loop K':>9} {'blocked tau':>12} {'blocked K':>10} "
           f"{'null p':>7} {'air spring':>11}")
@@ -130,10 +133,10 @@ def tables() -> None:
         print(f"{u:6.2f} {dpf / 1e5:7.2f} b {vf:4.2f} m/s {p.K * u / 1e5:6.2f} b {v_first:4.2f} m/s "
               f"{dpb / 1e5:9.2f} b")
     t0 = time.perf_counter()
-    q, fit = calibrate(p, replace(pn, fine_region=0.1, dead_volume_a=20e-6, dead_volume_b=20e-6))
-    print(f"\ncalibrate() from fine_region 0.1, dead volumes 20 cm^3: fine_region {q.fine_region:.3f}, "
+    q, fit = calibrate(p, replace(pn, flow_scale=0.4, dead_volume_a=20e-6, dead_volume_b=20e-6))
+    print(f"\ncalibrate() from flow_scale 0.4, dead volumes 20 cm^3: flow_scale {q.flow_scale:.4f}, "
           f"dead volume {q.dead_volume_a * 1e6:.1f} cm^3 -> tau {fit.tau:.4f} s, K {fit.K:.4g} Pa/V "
-          f"({time.perf_counter() - t0:.1f} s)")
+          f"({time.perf_counter() - t0:.1f} s; square wave +-{CALIBRATION_LEVELS[0]:g} V)")
 
 
 if __name__ == "__main__":

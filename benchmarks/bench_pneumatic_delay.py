@@ -10,9 +10,9 @@
 2. The loop's margins on that linearised truth (the controller as it runs, Kalman filter in it;
    pendctl.design.margins), for the nominal drive, a 60 Hz spool and half the dead volume, with
    0, 5 and 10 ms of I/O delay: the linear loop holds in every case.
-3. The large-signal cause: a metering edge's flow gain past the fine-metering region is ~20x
-   the one the small-signal fit (and the design) sees; its describing function against the
-   command amplitude, and the upper gain margins of 2.
+3. The large-signal cause: a metering edge's flow gain on the catalogue curve grows from 2.7 %/V
+   at the null to 31 %/V past 0.5 V, ~10x the one the small-signal fit (and the design) sees;
+   its describing function against the command amplitude, and the upper gain margins of 2.
    And (1) fitted to steps of growing amplitude: the gain a lab identification would see.
 4. The closed-loop grid (pendctl.simulate, the one control path): 0.5 and 1 rad/s flicks at
    2 s, both signs, seeds 1-2, 0 and 3 N Coulomb friction, on those rigs, without and with
@@ -90,16 +90,18 @@ def response(A, B, C, f_hz: np.ndarray) -> np.ndarray:
     return np.array([(C @ np.linalg.solve(si * np.eye(A.shape[0]) - A, B))[:, 0] for si in s])
 
 
-def describing_gain(a: float, w: float, ratio: float) -> float:
-    """Describing function of an edge's flow gain (slope 1 within +-w, ratio past it, the spool
-    at its stop past 1), relative to the small-signal slope, at amplitude a (fraction of stroke)."""
-    def ramp(x: float) -> float:  # DF of a unit-slope saturation at level x for amplitude a
-        if a <= x:
-            return 1.0
-        d = x / a
-        return (2.0 / math.pi) * (math.asin(d) + d * math.sqrt(1.0 - d * d))
-    # the characteristic: slope 1 to w, then `ratio` to 1 = ratio * sat(1) - (ratio - 1) * sat(w)
-    return ratio * ramp(1.0) - (ratio - 1.0) * ramp(w)
+def describing_gain(plant, a: float) -> float:
+    """Describing function of a chamber's flow gain, the opening edge less the closing one
+    (the leak cancels), relative to its slope at the null, at amplitude a (fraction of stroke)."""
+    theta = np.linspace(0.0, 2.0 * math.pi, 2001)[:-1]
+
+    def opening(s: float) -> float:
+        return plant.edge_conductance(s) - plant.edge_conductance(-s)
+
+    h = 1e-6
+    slope = (opening(h) - opening(-h)) / (2.0 * h)
+    first = np.mean([opening(a * math.sin(t)) * math.sin(t) for t in theta]) * 2.0
+    return first / (a * slope)
 
 
 def section_response(common: list[str]) -> dict:
@@ -150,16 +152,15 @@ def section_margins(common: list[str]) -> None:
 def section_edges(common: list[str]) -> dict:
     _, _, plant, _ = truth(common, [])
     pn = plant.pneumatic
-    _, cw = null_equilibrium(pn)
-    w = pn.fine_region
-    ratio = 2.0 * w * (pn.sonic_conductance - cw) / ((1.0 - w) * cw)
+    _, leak = null_equilibrium(pn)
+    full = pn.sonic_conductance * pn.flow_scale
     amps = np.linspace(0.05, 5.0, 100)
-    df = np.array([describing_gain(a / pn.spool_full_scale, w, ratio) for a in amps])
-    print(f"\n3. metering edge: fine region +-{w * pn.spool_full_scale:g} V about the null; flow gain past "
-          f"it {ratio:.1f}x the small-signal one (conductance {cw:.3g} -> {pn.sonic_conductance:.3g} "
-          "m^3/(s Pa))")
-    dfs = ", ".join(f"{a:g} V {describing_gain(a / pn.spool_full_scale, w, ratio):.2f}"
-                    for a in (1.25, 1.5, 1.75, 2, 3, 5))
+    df = np.array([describing_gain(plant, a / pn.spool_full_scale) for a in amps])
+    curve = ", ".join(f"{v:g} V {q:.1%}" for v, q in pn.flow_curve[1:])
+    print(f"\n3. metering edge: the catalogue curve (share of the full {full:.3g} m^3/(s Pa)) {curve}; "
+          f"leak {leak:.3g} m^3/(s Pa) on every edge")
+    dfs = ", ".join(f"{a:g} V {describing_gain(plant, a / pn.spool_full_scale):.2f}"
+                    for a in (0.2, 0.5, 1.0, 1.5, 2, 3, 5))
     print(f"   describing function (gain over the small-signal gain) at command amplitude: {dfs}")
     print("   (1) fitted to square-wave steps of growing amplitude (pendctl excite --experiment steps, "
           "pneumatic_response.small_signal_fit), slider in its PD loop / clamped:")

@@ -79,16 +79,26 @@ rig:
                              # catalogue 6.25 l/(s bar) scaled by nominal flow, 700 of 1400 l/min)
     critical_ratio: null     # 0.23: ISO 6358 b (catalogue, MPYE-5-1/4)
     laminar_ratio: null      # 0.995: ISO 6358's laminar region above it (0.995-0.999)
-    null_leakage: null       # 4.17e-4 m^3/s = 25 l/min ANR with the spool centred (catalogue maximum)
-    fine_region: null        # 0.25 of the stroke: fine-metering half-width (ASSUMPTION, calibrated
-                             # so the small-signal fit gives the paper's K = 1.1e5 Pa/V)
+    null_leakage: null       # 4.17e-4 m^3/s = 25 l/min ANR with the spool centred (catalogue maximum):
+                             # all four edges leak alike, at the null and closing (ASSUMPTION)
+    # Each metering edge's opening against the command from the 5 V null, [volts, share of the
+    # nominal flow], piecewise linear (CATALOGUE: FESTO MPYE-5, 2006/03, p. 1.5-5, flow at
+    # 6 -> 5 bar against setpoint voltage, read off its graph: 2.7 %/V to 0.2 V, 7 %/V to
+    # 0.35 V, 16 %/V to 0.5 V, 31 %/V to 1.33 V, 18-20 %/V to full stroke). From [0, 0] to
+    # [5, 1], volts rising, share never falling; null = this table. The leak is apart from it
+    flow_curve: [[0.0, 0.0], [0.2, 0.0054], [0.35, 0.0159], [0.5, 0.0399], [1.33, 0.2972],
+                 [3.0, 0.64], [5.0, 1.0]]
+    flow_scale: null         # 0.733: the curve's scale on this rig (CALIBRATED: the small-signal fit
+                             # about the null gives the paper's K = 1.1e5 Pa/V; unpublished, it
+                             # lumps the valve's tolerance, the graph reading and the lines)
     spool_damping: null      # 0.7: second-order spool damping ratio (ASSUMPTION)
     spool_order: null        # 2: second-order spool at the cut-off; 1: a first-order lag
     piston_area: null        # 176.7e-6 m^2: SMC CY1S15 catalogue (the paper rounds to 1.8e-4)
-    dead_volume_a: null      # 70e-6 m^3: end cap, fittings, port, ~2.2 m of 6 mm tube (ASSUMPTION,
-    dead_volume_b: null      # 70e-6 m^3   calibrated so the fit gives the paper's tau = 0.12 s)
-    polytropic_in: null      # 1.4: charging, Richer & Hurmuzlu (2000)
-    polytropic_out: null     # 1.0: discharging, Richer & Hurmuzlu (2000)
+    dead_volume_a: null      # 50.5e-6 m^3: end cap, fittings, port, ~1.5 m of 6 mm tube (CALIBRATED
+    dead_volume_b: null      # 50.5e-6 m^3   so the small-signal fit gives the paper's tau = 0.12 s)
+    polytropic_in: null      # 1.4: a chamber's inflow, charging (Richer & Hurmuzlu 2000); the
+    polytropic_out: null     # 1.0: outflow, discharging; both edges flowing, the net flow takes
+                             # the flows' weighted mix, so a steady chamber keeps its mass
     polytropic_work: null    # 1.2: on the piston work, Richer & Hurmuzlu (2000)
 
 valve:

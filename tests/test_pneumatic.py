@@ -27,6 +27,7 @@ from pendctl.model.pneumatic import (
     orifice_mass_flow,
 )
 from pendctl.model.pneumatic_response import (
+    CALIBRATION_LEVELS,
     air_spring_hz,
     calibrate,
     make_drive,
@@ -79,19 +80,49 @@ def test_laminar_region_is_continuous_linear_and_zero_at_equal_pressures():
 
 
 def test_catalogue_nominal_flow_and_null_leakage():
-    """700 l/min +-10 % at 6 -> 5 bar gauge with the spool at full stroke; 25 l/min at the null."""
-    plant = PneumaticPlant(frictionless())
+    """The catalogue curve at flow_scale 1: 700 l/min +-10 % at 6 -> 5 bar gauge at full stroke,
+    about 20 % of it at 1 V; the rig's edges are that times flow_scale, plus the leak; 25 l/min
+    at the null, where the chambers balance their mass flows (4.21 bar gauge at 6 bar)."""
     atm = PN.atmosphere
-    full = plant.edge_conductance(1.0)
-    q = orifice_mass_flow(full, 6e5 + atm, 5e5 + atm, PN) / RHO0 / LITRE_PER_MIN
-    assert 630 <= q <= 770, q
-    pc, cw = null_equilibrium(PN)
-    assert plant.edge_conductance(0.0) == pytest.approx(cw / 2)
-    supply = 2 * orifice_mass_flow(cw / 2, PN.supply_absolute, pc, PN) / RHO0
+    catalogue = PneumaticPlant(frictionless(), replace(PN, flow_scale=1.0))
+    rig = PneumaticPlant(frictionless())
+    pc, leak = null_equilibrium(PN)
+
+    def lpm(c):
+        return orifice_mass_flow(c, 6e5 + atm, 5e5 + atm, PN) / RHO0 / LITRE_PER_MIN
+
+    full = lpm(catalogue.edge_conductance(1.0) - leak)
+    assert 630 <= full <= 770, full
+    assert lpm(catalogue.edge_conductance(1.0 / 5.0) - leak) / full == pytest.approx(0.195, abs=0.01)
+    assert lpm(catalogue.edge_conductance(0.1 / 5.0) - leak) / full == pytest.approx(0.0027, rel=0.01)
+    for s in (0.01, 0.1, 0.3, 0.7, 1.0):
+        assert rig.edge_conductance(s) - leak == pytest.approx(
+            PN.flow_scale * (catalogue.edge_conductance(s) - leak), rel=1e-12)
+    for s in (0.0, -0.2, -1.0):  # an edge closing stays at its leak
+        assert rig.edge_conductance(s) == leak
+    supply = 2 * orifice_mass_flow(leak, PN.supply_absolute, pc, PN) / RHO0
     assert supply == pytest.approx(PN.null_leakage, rel=1e-9)
-    # the null pressure balances a_in m_in = a_out m_out on each chamber: no pressure rate
-    ra, rb = plant.pressure_rates(0.0, 0.0, pc, pc, 0.0)
+    assert pc - atm == pytest.approx(4.21e5, abs=0.01e5)
+    assert rig.null_pressure == pytest.approx(pc - atm)
+    # the null: no pressure rate, and no mass lost either (in = out on each chamber)
+    ra, rb = rig.pressure_rates(0.0, 0.0, pc, pc, 0.0)
     assert abs(ra) < 1e-3 and abs(rb) < 1e-3
+    m_in, m_out = orifice_mass_flow(leak, PN.supply_absolute, pc, PN), orifice_mass_flow(leak, pc, atm, PN)
+    assert m_in == pytest.approx(m_out, rel=1e-9)
+
+
+def test_flow_curve_is_validated_and_used_as_given():
+    with pytest.raises(ValueError, match="flow_curve"):
+        PneumaticParams(flow_curve=((0.0, 0.0), (5.0, 0.9)))
+    with pytest.raises(ValueError, match="flow_curve"):
+        PneumaticParams(flow_curve=((0.0, 0.0), (2.0, 0.5), (1.0, 0.6), (5.0, 1.0)))
+    with pytest.raises(ValueError, match="flow_curve"):
+        PneumaticParams(flow_curve=((0.0, 0.0), (2.0, 0.5), (3.0, 0.4), (5.0, 1.0)))
+    linear = PneumaticPlant(frictionless(), replace(PN, flow_curve=[[0, 0], [5, 1]]))
+    leak = null_equilibrium(PN)[1]
+    full = PN.flow_scale * PN.sonic_conductance
+    for s in (0.1, 0.5, 0.9):
+        assert linear.edge_conductance(s) == pytest.approx(leak + s * full, rel=1e-12)
 
 
 def test_inline_chamber_rates_equal_the_equations_written_from_the_orifice_formula():
@@ -111,11 +142,12 @@ def test_inline_chamber_rates_equal_the_equations_written_from_the_orifice_formu
         def rate(pc, vol, g_in, g_out, sign, v1=v1):
             m_in = orifice_mass_flow(g_in, ps, pc, PN)
             m_out = orifice_mass_flow(g_out, pc, pr, PN)
-            if pr <= pc <= ps:  # the usual path: a_in on the supply edge, a_out on the exhaust
-                net = PN.polytropic_in * m_in - PN.polytropic_out * m_out
-            else:  # a chamber outside [atmosphere, supply]: the net flow's direction decides
-                n = m_in - m_out
-                net = (PN.polytropic_in if n > 0 else PN.polytropic_out) * n
+            # what flows in and what flows out, whichever edge it goes through
+            inflow, outflow = max(m_in, 0.0) + max(-m_out, 0.0), max(-m_in, 0.0) + max(m_out, 0.0)
+            # the net flow at the exponent of the flows' mix: a_in alone charging, a_out alone
+            # discharging, zero where the mass balances
+            mix = (PN.polytropic_in * inflow + PN.polytropic_out * outflow) / (inflow + outflow)
+            net = mix * (inflow - outflow)
             return (rt * net - sign * PN.polytropic_work * pc * PN.piston_area * v1) / vol
 
         expected = (rate(pa, va, gp, gm, 1.0), rate(pb, vb, gm, gp, -1.0))
@@ -238,8 +270,8 @@ def test_spool_follows_the_command_at_the_catalogue_cut_off():
 
 
 def test_parameters_are_validated_by_name():
-    with pytest.raises(ValueError, match="fine_region"):
-        PneumaticParams(fine_region=1.5)
+    with pytest.raises(ValueError, match="flow_scale"):
+        PneumaticParams(flow_scale=0.0)
     with pytest.raises(ValueError, match="dead_volume_b"):
         PneumaticParams(dead_volume_b=0.0)
     with pytest.raises(ValueError, match="null_leakage"):
@@ -353,14 +385,22 @@ def test_step_experiment_on_the_first_order_plant_returns_its_own_tau_and_k():
     assert abs(fit.K / p.K - 1) < 1e-6
 
 
-def test_pneumatic_small_signal_fit_is_the_papers_drive_within_25_percent():
+def test_pneumatic_small_signal_fit_is_the_papers_drive_at_the_null():
     """Around the null at mid-stroke, 6 bar, the slider in a position loop (issue 10's
-    `steps` experiment), stick friction off: tau 0.12 s and K 1.1e5 Pa/V within 25 %."""
+    `steps` experiment), stick friction off: with calibrate()'s small square wave the fit is
+    the paper's tau 0.12 s and K 1.1e5 Pa/V (its calibration); with the experiment's default
+    +-0.2 V the loop's kick takes the command into the catalogue curve's steeper segments
+    (0.2-0.5 V): more gain, faster."""
     p = frictionless()
-    fit = small_signal_fit(p, PN, "loop")
-    assert fit.tau == pytest.approx(p.tau, rel=0.25)
-    assert abs(fit.K / p.K - 1) < 0.25
-    assert fit.vaf > 0.99  # (1) describes the small-signal drive well
+    fit = small_signal_fit(p, PN, "loop", levels=CALIBRATION_LEVELS)
+    assert fit.tau == pytest.approx(p.tau, rel=0.01)
+    assert abs(fit.K / p.K - 1) < 0.01
+    assert fit.vaf > 0.999  # (1) describes the small-signal drive well
+    tiny = small_signal_fit(p, PN, "loop", levels=(0.01, -0.01))  # the slope at the null itself
+    assert tiny.tau == pytest.approx(fit.tau, rel=0.01)
+    assert abs(tiny.K / fit.K - 1) < 0.01
+    wide = small_signal_fit(p, PN, "loop")
+    assert wide.K > 1.2 * fit.K and wide.tau < fit.tau  # measured: 1.43e5 Pa/V, 0.086 s
     rec = step_experiment(make_drive(p, PN, "loop"))
     assert np.abs(rec.q1).max() < 0.05  # the loop held the slider near the centre
     assert np.all(rec.pa > 0) and np.all(rec.pb > 0)
@@ -381,23 +421,24 @@ def test_supply_pressure_stiffens_the_air_spring_and_raises_the_pressure_gain():
 def test_large_commands_saturate_flow_and_pressure():
     plant = PneumaticPlant(frictionless())
     p = plant.params
-    small, _ = steady_state(plant, 0.25)
-    assert small == pytest.approx(p.K * 0.25, rel=0.1)  # (1) near the null
+    small, _ = steady_state(plant, 0.1)
+    assert small == pytest.approx(p.K * 0.1, rel=0.1)  # (1) near the null
     dp5, v5 = steady_state(plant, 5.0)
     _, v3 = steady_state(plant, 3.0)
     assert dp5 < PN.supply_pressure and dp5 > 0.9 * PN.supply_pressure  # bounded by the supply
     assert v5 - v3 < 0.05 * v5  # the velocity saturates; (1) would add 67 %
     blocked, _ = steady_state(plant, 2.0, blocked=True)
-    assert blocked == pytest.approx(PN.supply_pressure, rel=1e-3)
+    # the closed edges keep their null leak: a clamped carriage holds a little under the supply
+    assert 0.99 * PN.supply_pressure < blocked < PN.supply_pressure  # measured: 5.96e5 Pa
 
 
-def test_calibrate_finds_dead_volume_and_fine_region_for_a_target():
+def test_calibrate_finds_dead_volume_and_flow_scale_for_a_target():
     p = frictionless()
-    pn, fit = calibrate(p, replace(PN, fine_region=0.1, dead_volume_a=20e-6, dead_volume_b=20e-6))
+    pn, fit = calibrate(p, replace(PN, flow_scale=0.4, dead_volume_a=20e-6, dead_volume_b=20e-6))
     assert fit.tau == pytest.approx(p.tau, rel=0.01)
     assert abs(fit.K / p.K - 1) < 0.01
-    assert pn.fine_region == pytest.approx(PN.fine_region, rel=0.05)  # the shipped defaults are it
-    assert pn.dead_volume_a == pytest.approx(PN.dead_volume_a, rel=0.05)
+    assert pn.flow_scale == pytest.approx(PN.flow_scale, rel=0.02)  # the shipped defaults are it
+    assert pn.dead_volume_a == pytest.approx(PN.dead_volume_a, rel=0.03)
 
 
 class ReferencePneumatic(PneumaticPlant):

@@ -129,7 +129,11 @@ def test_the_shipped_pneumatic_comments_name_the_models_values():
     """config/pendulum.yaml documents each rig.pneumatic default beside its source."""
     text = CONFIG.read_text().split("\n  pneumatic:\n", 1)[1]
     pn = PneumaticParams()
+    # the flow curve is written out: the shipped table is the model's default
+    assert tuple(map(tuple, load_config(CONFIG).config.rig.pneumatic.flow_curve)) == pn.flow_curve
     for key in RigConfig.model_fields["pneumatic"].annotation.model_fields:
+        if key == "flow_curve":
+            continue
         m = re.search(rf"^    {key}: null +# ([0-9.e+-]+)", text, re.M)
         assert m, key
         assert float(m.group(1)) == pytest.approx(getattr(pn, key), rel=2e-3), key

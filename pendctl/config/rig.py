@@ -8,6 +8,7 @@ and a study varies the truth alone (``--set rig.K=1.4e5`` leaves the gain bit-id
 On the real card (`backend.kind: pcl812` on a rig) this section is unused.
 """
 
+import itertools
 import math
 from typing import Annotated, Any, Literal
 
@@ -19,6 +20,8 @@ from pendctl.config.sensors import SCALE_MAX, SCALE_MIN, InputVolts, SensorsConf
 
 # the plant keys a rig may set; the rest of the plant (the valve's voltages) is the card's
 PLANT_KEYS = ("m1", "m2", "L", "J", "g", "b", "A", "tau", "K", "stroke", "friction")
+# the MPYE-5's command from its 5 V null to full stroke (0-10 V): where a flow curve ends [V]
+FULL_STROKE_V = 5.0
 # sensor noise at the A/D input, 1 sigma, [0, 1 V]: a fifth of the input range is already no sensor
 NoiseVolts = Annotated[float, between(0.0, 1.0)]
 
@@ -27,6 +30,29 @@ def _as_plant(name: str) -> Any:
     """plant.NAME's type with its physical range (declared once, in plant.py), or null."""
     info = PlantConfig.model_fields[name]
     return Annotated[(info.annotation, *info.metadata)] | None
+
+
+def flow_curve_problem(curve, full_scale: float = 5.0) -> str:
+    """What is wrong with a flow curve ((volts from the null, share of nominal flow), ...), or ''."""
+    pts = [tuple(pt) for pt in curve]
+    if any(len(pt) != 2 for pt in pts):
+        return f"got {[list(pt) for pt in pts]}, expected [volts, share] pairs"
+    if len(pts) < 2:
+        return f"got {len(pts)} point(s), expected at least 2 [volts, share] pairs"
+    if not all(math.isfinite(v) and math.isfinite(q) for v, q in pts):
+        return f"got {[list(pt) for pt in pts]}, expected finite numbers"
+    if pts[0] != (0.0, 0.0):
+        return f"got first point {list(pts[0])}, expected [0, 0] (no opening at the null)"
+    if pts[-1] != (full_scale, 1.0):
+        return (f"got last point {list(pts[-1])}, expected [{full_scale:g}, 1] "
+                "(nominal flow at full stroke)")
+    for (v0, q0), (v1, q1) in itertools.pairwise(pts):
+        if not v1 > v0:
+            return f"got {v0:g} V then {v1:g} V, expected the volts to rise strictly"
+        if q1 < q0:
+            return f"got share {q0:g} then {q1:g} (at {v1:g} V), expected a share that never falls"
+    return ""
+
 
 
 class RigChannelConfig(Section):
@@ -87,8 +113,12 @@ class RigPneumaticConfig(Section):
     # supply consumption with the spool centred [m^3/s ANR], [0.006, 60 l/min]: the MPYE-5's
     # catalogue 25 l/min is its maximum (pendctl check-config: below the valve's full flow)
     null_leakage: Annotated[float, between(1.0e-7, 1.0e-3)] | None = None
-    # half-width of the fine-metering region around the null, fraction of the stroke, [0.01, 0.99]
-    fine_region: Annotated[float, between(0.01, 0.99)] | None = None
+    # each metering edge's opening: [[volts from the null, share of nominal flow], ...], piecewise
+    # linear; from [0, 0] to [5, 1] (full stroke), volts rising, share never falling (the
+    # catalogue's curve is PneumaticParams' default, pendctl/model/pneumatic.py)
+    flow_curve: list[list[float]] | None = None
+    # the curve's scale on this rig, [0.1, 3]: past 3 this is another valve size
+    flow_scale: Annotated[float, between(0.1, 3.0)] | None = None
     spool_damping: Annotated[float, between(0.05, 5.0)] | None = None  # second-order spool's zeta
     spool_order: Annotated[int, Field(ge=1, le=2)] | None = None  # 2: second order; 1: a lag
     # [m^2]: as plant.A (rig.A is the first-order drive's force per pascal, this the cylinder's)
@@ -100,6 +130,14 @@ class RigPneumaticConfig(Section):
     polytropic_in: Annotated[float, between(1.0, 1.4)] | None = None
     polytropic_out: Annotated[float, between(1.0, 1.4)] | None = None
     polytropic_work: Annotated[float, between(1.0, 1.4)] | None = None
+
+    @model_validator(mode="after")
+    def _curve(self) -> "RigPneumaticConfig":
+        if self.flow_curve is not None:
+            problem = flow_curve_problem(self.flow_curve, FULL_STROKE_V)
+            if problem:
+                raise ValueError(f"flow_curve: {problem}")
+        return self
 
     def given(self) -> dict[str, Any]:
         """The keys set (not null), by PneumaticParams' names."""

@@ -66,7 +66,7 @@ def linearise_pneumatic(plant, q1: float = 0.0) -> tuple[np.ndarray, np.ndarray,
         sp[i] += h
         sm[i] -= h
         A[:, j] = (f(sp, 0.0) - f(sm, 0.0)) / (2.0 * h)
-    du = 1e-4  # [V], well inside the fine-metering region
+    du = 1e-4  # [V], well inside the flow curve's first segment (+-0.2 V)
     B[:, 0] = (f(s0, du) - f(s0, -du)) / (2.0 * du)
     C = np.zeros((3, n))
     C[0, 0] = C[1, 2] = 1.0

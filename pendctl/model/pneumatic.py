@@ -8,13 +8,32 @@ the proportional valve.
 Chambers (Richer & Hurmuzlu, "A high performance pneumatic force actuator system: Part I",
 J. Dyn. Sys. Meas. Control 122(3):416-425, 2000), absolute pressures inside::
 
-    dpA/dt = (R T / VA) (a_in m_in,A - a_out m_out,A) - a pA A q1' / VA
-    dpB/dt = (R T / VB) (a_in m_in,B - a_out m_out,B) + a pB A q1' / VB
+    dpA/dt = (R T / VA) a(m_in,A, m_out,A) (m_in,A - m_out,A) - a_w pA A q1' / VA
+    dpB/dt = (R T / VB) a(m_in,B, m_out,B) (m_in,B - m_out,B) + a_w pB A q1' / VB
     VA = V0A + A (L/2 + q1),  VB = V0B + A (L/2 - q1)
+    a(m_in, m_out) = (a_in m_in + a_out m_out) / (m_in + m_out)
 
 with a_in = 1.4 (charging close to adiabatic), a_out = 1 (discharging close to isothermal)
-and a = 1.2 on the piston work, their values; V0 is the dead volume of the end caps,
+and a_w = 1.2 on the piston work, their values; V0 is the dead volume of the end caps,
 fittings, the valve's ports and the tubing. Chamber A is the one that pushes +q1.
+
+The exponents: Richer & Hurmuzlu's come from a chamber charging (inflow only) or discharging
+(outflow only), written a_in m_in - a_out m_out. Applied to a chamber that fills and vents at once (both edges
+leak at the null) that form is not mass-consistent: its steady state, a_in m_in = a_out m_out,
+has the chamber losing 40 % more mass than it gains at constant pressure, volume and
+temperature (4.91 bar gauge at 6 bar where the mass balances at 4.21). Here the exponent
+multiplies the NET flow: the chamber as a whole charges or discharges, and its exponent is
+the two flows' mix, a_in with only inflow and a_out with only outflow (their model exactly),
+1.2 where both are equal. So the pressure stands still exactly where the mass does (the
+null's steady state keeps its mass), and the rate is smooth through the null, unlike a
+switch on the net flow's sign (which gives the same steady state with a kink in it). The
+chamber's temperature stays the model's T: an energy equation with T as a state would refine
+the transients, not the steady state (inflow at supply temperature and outflow at chamber
+temperature balance when the mass does).
+
+End caps: with the slider pressed on a cap (at the cap, at rest, pushed into it) a sub-step
+uses no piston work in any RK4 stage: the shared mechanics lets the stages' velocities grow
+into the cap and clamps them afterwards, which must not leak into the pressures.
 
 Valve: a 5/3 proportional spool (FESTO MPYE-5-1/8-HF-010-B). Each of its four metering
 edges (P->A, A->R, P->B, B->R) is an orifice with the ISO 6358 flow characteristic
@@ -28,11 +47,15 @@ MathWorks' "Orifice ISO 6358 (G)" and MapleSim's "Air Orifice ISO6358" state it)
 The laminar line that ISO 6358 allows near pd/pu = 1 (continuous at r_lam) removes the
 subsonic curve's infinite slope there, so fixed-step RK4 stays stable. An edge's C follows
 the spool position s in [-1, 1] (s = command / 5 V through second-order spool dynamics at
-the catalogue cut-off): a fine-metering region |s| < w around the null where the edge's
-conductance runs linearly from 0 to C_w (C_w / 2 at the null on all four edges: the null
-leakage), then the main port opening linearly to the catalogue C at full stroke. The
-fine-region width w is not published: it is calibrated so that the drive's small-signal
-fit around the null matches the paper's (1) (see :mod:`pendctl.model.pneumatic_response`).
+the catalogue cut-off): C = c_leak + flow_scale C_full share(5 V s) on the side where the
+edge opens, c_leak on the other. share() is the catalogue's flow curve (flow at 6 -> 5 bar
+against the setpoint voltage, piecewise linear in ``flow_curve``): a low-gain zone of about
++-0.5 V rising gradually (2.7 %/V to 0.2 V, 7 %/V to 0.35 V, 16 %/V to 0.5 V), then 31 %/V
+to 1.33 V and about 19 %/V to full stroke. c_leak is the clearance leak of every edge, set by
+the catalogue's leakage at the null (both edges of a chamber slightly open); it sets the null
+pressure and supply consumption, not the slope. flow_scale is not published: it is calibrated
+so that the drive's small-signal fit around the null matches the paper's K (and the dead
+volumes its tau; see :mod:`pendctl.model.pneumatic_response` and docs/pneumatic-model.md).
 
 Sources (every :class:`PneumaticParams` default names its own): FESTO MPYE-5 catalogue
 (nominal flow 700 l/min for the G1/8-HF, cut-off ~95 Hz, leakage <= 25 l/min, 0-10 V with
@@ -45,12 +68,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 
+from pendctl.config.rig import flow_curve_problem
 from pendctl.model.params import PlantParams
 from pendctl.model.plant import SliderPendulum
 
 LITRE_PER_MIN = 1.0e-3 / 60.0  # [m^3/s]
 L_PER_S_BAR = 1.0e-3 / 1.0e5  # sonic conductance l/(s bar) -> m^3/(s Pa)
+# FESTO MPYE-5 catalogue (2006/03, p. 1.5-5): flow at 6 -> 5 bar against the setpoint voltage,
+# share of the nominal flow against volts from the 5 V null, read from its graph: about
+# 2.7 %/V within 0.2 V, 7 %/V to 0.35 V, 16 %/V to 0.5 V, 31 %/V to 1.33 V, 18-25 %/V beyond
+CATALOGUE_FLOW_CURVE = ((0.0, 0.0), (0.2, 0.0054), (0.35, 0.0159), (0.5, 0.0399), (1.33, 0.2972),
+                        (3.0, 0.64), (5.0, 1.0))
 LAMINAR_STIFF_H = 0.5  # longest sub-step times the fastest chamber relaxation rate
 SPOOL_OVERSHOOT = 0.05  # margin on the spool's reach within a hold, fraction of its stroke
 
@@ -72,25 +102,28 @@ class PneumaticParams:
     sonic_conductance: float = 3.1 * L_PER_S_BAR  # each edge at full spool stroke [m^3/(s Pa)]
     critical_ratio: float = 0.23  # b of ISO 6358 (catalogue, MPYE-5-1/4)
     laminar_ratio: float = 0.995  # r_lam, ISO 6358's laminar region above it (0.995-0.999)
-    # catalogue: "leakage up to 25 l/min" with the spool centred: total supply consumption
+    # catalogue: "leakage up to 25 l/min" with the spool centred: total supply consumption; the
+    # model gives each edge the same clearance leak, at the null and closing (assumption)
     null_leakage: float = 25.0 * LITRE_PER_MIN  # [m^3/s ANR]
-    # assumption, not published: half-width of the fine-metering region around the null,
-    # fraction of the spool stroke; calibrated (pneumatic_response.calibrate) so that the
-    # small-signal fit gives the paper's K = 1.1e5 Pa/V (K goes as 1 / fine_region)
-    fine_region: float = 0.25
+    # catalogue: each metering edge's opening against the command from the null, the flow
+    # curve at 6 -> 5 bar (FESTO MPYE-5, 2006/03, p. 1.5-5) read as (volts, share of nominal)
+    flow_curve: tuple[tuple[float, float], ...] = CATALOGUE_FLOW_CURVE
+    # calibrated: the catalogue curve's scale on this rig (the valve's tolerance, supply line
+    # and fittings); pneumatic_response.calibrate sets it for the paper's K = 1.1e5 Pa/V
+    flow_scale: float = 0.733
     spool_full_scale: float = 5.0  # command from the null to full stroke [V] (catalogue: 0-10 V, 5 V mid)
     spool_cutoff_hz: float = 95.0  # catalogue: cut-off at full stroke, G1/8 size [Hz]
     spool_damping: float = 0.7  # assumption: second-order spool, damping ratio
     spool_order: int = 2  # 2: second-order spool at the cut-off; 1: first-order lag
     piston_area: float = 176.7e-6  # SMC CY1S15 catalogue [m^2] (the paper rounds to 1.8e-4)
-    # assumption, not published: end cap, fittings, the valve's port and the tubing, per side;
-    # calibrated so that the small-signal fit gives the paper's tau = 0.12 s (tau goes as the
-    # chamber volume: the air spring against the viscous friction b). 70 cm^3 is about 2.2 m
-    # of 6 mm bore tube (62 cm^3) and 8 cm^3 of ports: the paper's valve sits on the bench
-    dead_volume_a: float = 70.0e-6  # [m^3]
-    dead_volume_b: float = 70.0e-6  # [m^3]
-    polytropic_in: float = 1.4  # a_in, Richer & Hurmuzlu (2000)
-    polytropic_out: float = 1.0  # a_out, Richer & Hurmuzlu (2000)
+    # not published: end cap, fittings, the valve's port and the tubing, per side; calibrated
+    # so that the small-signal fit gives the paper's tau = 0.12 s (tau goes as the chamber
+    # volume: the air spring against the viscous friction b). 50.5 cm^3 is about 1.5 m of
+    # 6 mm bore tube (42 cm^3) and 8 cm^3 of ports: the paper's valve sits on the bench
+    dead_volume_a: float = 50.5e-6  # [m^3]
+    dead_volume_b: float = 50.5e-6  # [m^3]
+    polytropic_in: float = 1.4  # a_in, Richer & Hurmuzlu (2000): the inflow's share of the exponent
+    polytropic_out: float = 1.0  # a_out, Richer & Hurmuzlu (2000): the outflow's
     polytropic_work: float = 1.2  # a on the piston work term, Richer & Hurmuzlu (2000)
 
     def __post_init__(self) -> None:
@@ -102,7 +135,7 @@ class PneumaticParams:
             ("critical_ratio", 0.0 < self.critical_ratio < self.laminar_ratio, "in (0, laminar_ratio)"),
             ("laminar_ratio", self.laminar_ratio < 1.0, "< 1"),
             ("null_leakage", self.null_leakage > 0.0, "> 0"),
-            ("fine_region", 0.0 < self.fine_region < 1.0, "in (0, 1)"),
+            ("flow_scale", math.isfinite(self.flow_scale) and self.flow_scale > 0.0, "> 0"),
             ("spool_full_scale", self.spool_full_scale > 0.0, "> 0 V"),
             ("spool_cutoff_hz", self.spool_cutoff_hz > 0.0, "> 0 Hz"),
             ("spool_damping", self.spool_damping > 0.0, "> 0"),
@@ -114,6 +147,11 @@ class PneumaticParams:
         for name, ok, expected in checks:
             if not ok:
                 raise ValueError(f"{name}: got {getattr(self, name)!r}, expected {expected}")
+        curve = tuple((float(v), float(q)) for v, q in self.flow_curve)
+        problem = flow_curve_problem(curve, self.spool_full_scale)
+        if problem:
+            raise ValueError(f"flow_curve: {problem}")
+        object.__setattr__(self, "flow_curve", curve)
 
     @property
     def supply_absolute(self) -> float:
@@ -140,25 +178,37 @@ def orifice_mass_flow(c: float, pu: float, pd: float, p: PneumaticParams) -> flo
 
 
 def null_equilibrium(p: PneumaticParams) -> tuple[float, float]:
-    """(chamber pressure [Pa absolute], fine-region conductance C_w [m^3/(s Pa)]) at the null.
+    """(chamber pressure [Pa absolute], leak conductance of each edge [m^3/(s Pa)]) at the null.
 
-    With the spool centred every edge has C_w / 2; a chamber settles where the pressure
-    rate is zero, a_in m_in = a_out m_out (the flows scale with C, so the pressure does
-    not depend on it), and C_w then follows from the catalogue leakage: the supply's
-    consumption through both chambers.
+    With the spool centred all four edges leak through the same conductance c; a chamber
+    settles where its mass flows balance, m_in = m_out (the flows scale with c, so the
+    pressure does not depend on it, nor on the polytropic exponents: they multiply the
+    net flow), and c then follows from the catalogue leakage: the supply's consumption
+    through both chambers.
     """
     from scipy.optimize import brentq  # here: the daemon on a first-order rig never needs it
 
     ps, pr = p.supply_absolute, p.atmosphere
 
     def balance(pc):
-        return (p.polytropic_in * orifice_mass_flow(1.0, ps, pc, p)
-                - p.polytropic_out * orifice_mass_flow(1.0, pc, pr, p))
+        return orifice_mass_flow(1.0, ps, pc, p) - orifice_mass_flow(1.0, pc, pr, p)
 
     pc = brentq(balance, pr * (1 + 1e-9), ps * (1 - 1e-9), xtol=1e-6, rtol=1e-14)
     per_unit = orifice_mass_flow(1.0, ps, pc, p)  # kg/s per unit conductance, one chamber
-    c_half = p.null_leakage * p.reference_density / (2.0 * per_unit)
-    return pc, 2.0 * c_half
+    return pc, p.null_leakage * p.reference_density / (2.0 * per_unit)
+
+
+def polytropic_net(m_in: float, m_out: float, a_in: float, a_out: float) -> float:
+    """a (m_in - m_out): the chamber's net mass flow [kg/s] times its polytropic exponent, the
+    inflow's a_in and the outflow's a_out weighted by their shares (m_in, m_out >= 0).
+
+    One edge open (Richer & Hurmuzlu's experiments): a_in m_in or -a_out m_out, their model.
+    Both open: zero exactly where the mass balances, so a steady chamber keeps its mass.
+    """
+    total = m_in + m_out
+    if total <= 0.0:
+        return 0.0
+    return (a_in * m_in + a_out * m_out) * (m_in - m_out) / total
 
 
 def expm2(m: tuple[tuple[float, float], tuple[float, float]], dt: float) -> tuple[float, float, float, float]:
@@ -189,11 +239,11 @@ class PneumaticPlant(SliderPendulum):
 
     __slots__ = (
         "_area",
-        "_cw",
         "_edge",
         "_edges",
         "_hold",
         "_lam_rate",
+        "_leak",
         "_phi_cache",
         "_rates",
         "_spool_m",
@@ -212,12 +262,12 @@ class PneumaticPlant(SliderPendulum):
         pn = pneumatic if pneumatic is not None else PneumaticParams()
         self.pneumatic = pn
         self._area = pn.piston_area
-        pc, cw = null_equilibrium(pn)
-        self._cw = cw
+        pc, leak = null_equilibrium(pn)
+        self._leak = leak
         self.null_pressure = pc - pn.atmosphere  # gauge [Pa]
-        if cw >= pn.sonic_conductance:
+        if leak >= pn.sonic_conductance * pn.flow_scale:
             raise ValueError(f"null_leakage: got {pn.null_leakage!r} m^3/s, expected a leak "
-                             "smaller than the valve's full flow (C_w < sonic_conductance)")
+                             "smaller than the valve's full flow (leak < sonic_conductance)")
         self._edge, self._edges = self._make_edge()
         self._rates = self._make_rates()
         # fastest chamber relaxation per unit conductance over volume (laminar slope, a_in)
@@ -299,27 +349,38 @@ class PneumaticPlant(SliderPendulum):
         return 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
 
     def _make_edge(self):
-        """Conductance of an edge against its signed opening s: the fine-metering region
-        |s| < w (0 to C_w), then the main port (C_w to the catalogue C at full stroke)."""
+        """Conductance of an edge against its signed opening s: the leak c at and below
+        the null, c plus the flow curve's share of the full conductance above it."""
+        from bisect import bisect_right
+
         pn = self.pneumatic
-        w, cw, cmax = pn.fine_region, self._cw, pn.sonic_conductance
-        half_cw, inv_w = 0.5 * cw, 1.0 / w
-        slope = (cmax - cw) / (1.0 - w)
+        leak, cfull = self._leak, pn.sonic_conductance * pn.flow_scale
+        xs = [v / pn.spool_full_scale for v, _ in pn.flow_curve]
+        ys = [cfull * q for _, q in pn.flow_curve]
+        slopes = [(y1 - y0) / (x1 - x0)
+                  for (x0, x1), (y0, y1) in zip(pairwise(xs), pairwise(ys), strict=True)]
+        x1 = xs[1]
+        s1 = slopes[0]
+        top = leak + cfull
+
+        def opening(s):
+            if s < x1:  # the first segment: the small-signal path
+                return leak + s1 * s
+            if s >= 1.0:
+                return top
+            i = bisect_right(xs, s) - 1
+            return leak + ys[i] + slopes[i] * (s - xs[i])
 
         def edge(s):
-            if s <= -w:
-                return 0.0
-            if s < w:
-                return half_cw * (1.0 + s * inv_w)
-            if s < 1.0:
-                return cw + slope * (s - w)
-            return cmax
+            return opening(s) if s > 0.0 else leak
 
         def edges(x):
             """(P->A and B->R, A->R and P->B) at spool position x: one call for all four."""
-            if -w < x < w:
-                return half_cw * (1.0 + x * inv_w), half_cw * (1.0 - x * inv_w)
-            return edge(x), edge(-x)
+            if x > 0.0:
+                return opening(x), leak
+            if x < 0.0:
+                return leak, opening(-x)
+            return leak, leak
         return edge, edges
 
     def _make_rates(self):
@@ -335,38 +396,48 @@ class PneumaticPlant(SliderPendulum):
         rho = pn.reference_density * math.sqrt(pn.reference_temperature / pn.temperature)
         rt = pn.gas_constant * pn.temperature
         ain, aout, aw = pn.polytropic_in, pn.polytropic_out, pn.polytropic_work
-        fill_scale = rt * ain * rho * ps  # R T a_in m / C at a choked supply edge
-        vent_scale = rt * aout * rho  # R T a_out m / (C pu) at a choked exhaust edge
+        fill_scale = rt * rho * ps  # R T m / C at a choked supply edge
+        vent_scale = rt * rho  # R T m / (C pu) at a choked exhaust edge
         inv_ps = 1.0 / ps
         area, half = self._area, self._half_stroke
         va0, vb0 = pn.dead_volume_a + area * half, pn.dead_volume_b + area * half
         sqrt = math.sqrt
 
         def reverse(pc, g_in, g_out):
-            """R T (a_in m_in - a_out m_out) for a chamber outside [atmosphere, supply]."""
-            m_in = orifice_mass_flow(g_in, ps, pc, pn) - orifice_mass_flow(g_out, pc, pr, pn)
-            return rt * (ain * m_in if m_in > 0.0 else aout * m_in)
+            """R T a (m_in - m_out) for a chamber outside [atmosphere, supply]: edges that flow
+            backwards count on the other side."""
+            f_in = orifice_mass_flow(g_in, ps, pc, pn)
+            f_out = orifice_mass_flow(g_out, pc, pr, pn)
+            m_in = (f_in if f_in > 0.0 else 0.0) + (-f_out if f_out < 0.0 else 0.0)
+            m_out = (-f_in if f_in < 0.0 else 0.0) + (f_out if f_out > 0.0 else 0.0)
+            return rt * polytropic_net(m_in, m_out, ain, aout)
 
         def net(pc, g_in, g_out):
-            """R T (a_in m_in - a_out m_out) of a chamber at pc filling through g_in and
-            venting through g_out: ISO 6358 on both edges, with the laminar line."""
+            """R T a (m_in - m_out) of a chamber at pc filling through g_in and venting
+            through g_out: ISO 6358 on both edges, with the laminar line; the exponent is
+            the flows' mix (:func:`polytropic_net`)."""
             if not pr <= pc <= ps:
                 return reverse(pc, g_in, g_out)
             r = pc * inv_ps  # supply edge
             if r <= b:
-                m = g_in * fill_scale
+                mi = g_in * fill_scale
             elif r <= rl:
                 y = (r - b) * ib
-                m = g_in * fill_scale * sqrt(1.0 - y * y)
+                mi = g_in * fill_scale * sqrt(1.0 - y * y)
             else:
-                m = g_in * fill_scale * kl * (1.0 - r)
+                mi = g_in * fill_scale * kl * (1.0 - r)
             r = pr / pc  # exhaust edge
             if r <= b:
-                return m - g_out * vent_scale * pc
-            if r <= rl:
+                mo = g_out * vent_scale * pc
+            elif r <= rl:
                 y = (r - b) * ib
-                return m - g_out * vent_scale * pc * sqrt(1.0 - y * y)
-            return m - g_out * vent_scale * pc * kl * (1.0 - r)
+                mo = g_out * vent_scale * pc * sqrt(1.0 - y * y)
+            else:
+                mo = g_out * vent_scale * pc * kl * (1.0 - r)
+            total = mi + mo
+            if total <= 0.0:
+                return 0.0
+            return (ain * mi + aout * mo) * (mi - mo) / total
 
         def rates(q1, v1, pa, pb, gp, gm):
             """(dpA/dt, dpB/dt): A fills through gp and vents through gm, B the other way."""
@@ -431,19 +502,22 @@ class PneumaticPlant(SliderPendulum):
             g0p, g0m = g1p, g1m
             g1p, g1m = edges(x)
             a1, b1, c1 = accel(q2, v1, w2, area * (pa - pb), z)
+            # pressed on an end cap: the piston stands still through the sub-step whatever the
+            # stages' velocities (the mechanics clamps them afterwards), so no piston work
+            m = 0.0 if (q1 >= end or q1 <= -end) and v1 == 0.0 and a1 * q1 > 0.0 else 1.0
             ra1, rb1 = rates(q1, v1, pa, pb, g0p, g0m)
             v2, w2b = v1 + hh * a1, w2 + hh * b1
             pa2, pb2 = pa + hh * ra1, pb + hh * rb1
             a2, b2, c2 = accel(q2 + hh * w2, v2, w2b, area * (pa2 - pb2), z + hh * c1)
-            ra2, rb2 = rates(q1 + hh * v1, v2, pa2, pb2, gmp, gmm)
+            ra2, rb2 = rates(q1 + hh * v1, m * v2, pa2, pb2, gmp, gmm)
             v3, w3 = v1 + hh * a2, w2 + hh * b2
             pa3, pb3 = pa + hh * ra2, pb + hh * rb2
             a3, b3, c3 = accel(q2 + hh * w2b, v3, w3, area * (pa3 - pb3), z + hh * c2)
-            ra3, rb3 = rates(q1 + hh * v2, v3, pa3, pb3, gmp, gmm)
+            ra3, rb3 = rates(q1 + m * hh * v2, m * v3, pa3, pb3, gmp, gmm)
             v4, w4 = v1 + h * a3, w2 + h * b3
             pa4, pb4 = pa + h * ra3, pb + h * rb3
             a4, b4, c4 = accel(q2 + h * w3, v4, w4, area * (pa4 - pb4), z + h * c3)
-            ra4, rb4 = rates(q1 + h * v3, v4, pa4, pb4, g1p, g1m)
+            ra4, rb4 = rates(q1 + m * h * v3, m * v4, pa4, pb4, g1p, g1m)
             q1 += h6 * (v1 + 2.0 * (v2 + v3) + v4)
             v1 += h6 * (a1 + 2.0 * (a2 + a3) + a4)
             q2 += h6 * (w2 + 2.0 * (w2b + w3) + w4)

@@ -24,6 +24,10 @@ from pendctl.model.plant import Plant
 from pendctl.model.pneumatic import PneumaticParams, PneumaticPlant
 
 HOLDS = ("loop", "free", "blocked")
+# calibrate()'s square wave [V from the null]: the loop's kick at each switch doubles it, so the
+# command stays within +-0.1 V, inside the catalogue curve's first segment (+-0.2 V): the fit
+# is then the slope at the null, which is what the paper's K pins (0.01-0.1 V agree to 1 %)
+CALIBRATION_LEVELS = (0.05, -0.05)
 BLOCKED_MASS = 1.0e6  # [kg]: a clamped carriage
 
 
@@ -80,30 +84,30 @@ def small_signal_fit(params: PlantParams, pneumatic: PneumaticParams | None, hol
 
 
 def calibrate(params: PlantParams, pneumatic: PneumaticParams, tau: float | None = None,
-              K: float | None = None, rtol: float = 0.01, max_iter: int = 8
-              ) -> tuple[PneumaticParams, FirstOrderFit]:
-    """The dead volumes and fine-metering width that make the drive's small-signal fit
-    (``loop`` hold, friction off) equal (tau, K) (default: the design model's).
+              K: float | None = None, rtol: float = 0.01, max_iter: int = 8,
+              levels: tuple[float, float] = CALIBRATION_LEVELS) -> tuple[PneumaticParams, FirstOrderFit]:
+    """The dead volumes and flow scale that make the drive's small-signal fit (``loop``
+    hold, friction off) equal (tau, K) (default: the design model's).
 
-    Fixed-point on the drive's own scaling: K goes as 1 / fine_region (flow gain at the
-    null), tau as the total chamber volume (the air spring against the viscous friction b,
-    tau ~ b V / (2 a p A^2)); both dead volumes move by the same amount.
+    Fixed-point on the drive's own scaling: K goes as the flow scale (the catalogue curve's
+    slope at the null times it), tau as the total chamber volume (the air spring against
+    the viscous friction b, tau ~ b V / (2 a p A^2)); both dead volumes move by the same amount.
     """
     tau = params.tau if tau is None else tau
     K = params.K if K is None else K
     params = replace(params, friction=replace(params.friction, enabled=False))
     pn = pneumatic
     swept = pn.piston_area * params.stroke / 2
-    fit = small_signal_fit(params, pn)
+    fit = small_signal_fit(params, pn, levels=levels)
     for _ in range(max_iter):
         if abs(fit.tau / tau - 1.0) <= rtol and abs(fit.K / K - 1.0) <= rtol:
             break
         grow = (pn.dead_volume_a + swept) * (tau / fit.tau - 1.0)
         floor = 0.05 * swept
-        pn = replace(pn, fine_region=min(0.95, pn.fine_region * fit.K / K),
+        pn = replace(pn, flow_scale=pn.flow_scale * K / fit.K,
                      dead_volume_a=max(floor, pn.dead_volume_a + grow),
                      dead_volume_b=max(floor, pn.dead_volume_b + grow))
-        fit = small_signal_fit(params, pn)
+        fit = small_signal_fit(params, pn, levels=levels)
     return pn, fit
 
 
