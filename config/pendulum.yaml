@@ -179,15 +179,17 @@ controller:
     kd: 6.0            # [V/(rad/s)]
   gain: null           # explicit K, 5 numbers [V/m, V/(m/s), V/rad, V/(rad/s), V/Pa]; replaces the design
   slider_reference: 0.0  # slider set-point from the stroke centre [m]
-  output_limit: null   # bound on the feedback's command from the null [V]; null = none. A valve whose
-                       # flow gain grows past a fine-metering region needs it (the pneumatic rig: 1.5;
-                       # README "The pneumatic drive and I/O delay"); the first-order rig's valve does not
+  output_limit: null   # a fixed bound on the feedback's command from the null [V]; null = none. The
+                       # governor below bounds it only while the command oscillates: a fixed bound small
+                       # enough for the pneumatic rig's delay leaves too little for a flick on the
+                       # first-order one (docs/robust-default.md)
   friction_compensation:
     # Added to the feedback's command while RUNNING only (never outside it), at most limit_share
     # of the valve span either way. README "Friction compensation" tabulates every kind
-    # on 0-10 N of Coulomb friction. None meets issue 11's goal past 2 N; stick cuts plain LQR's
-    # limit cycle by about 40 % for a slightly louder valve; the default stays none (README says why).
-    kind: none           # none | coulomb | dither | knocker | stick
+    # on 0-10 N of Coulomb friction. None meets issue 11's goal past 2 N. stick cuts plain LQR's
+    # stick-slip cycle from 0.37 to about 0.2 deg, under the 0.25 deg "calm" of the shipped
+    # controller's goal (docs/robust-default.md), for a slightly louder valve: the default since then.
+    kind: stick          # none | coulomb | dither | knocker | stick
     limit_share: 0.1     # bound on the compensator's output, share of valve max - min (0.1: +-1 V)
     coulomb:             # kind coulomb: force tanh(v / velocity_band) in the sign of the slider velocity
       force: 3.0         # Coulomb force fed forward [N] (plant.friction.coulomb)
@@ -211,6 +213,20 @@ controller:
       kick_ratio: 0.6    # ... toward this share of the breakaway force ...
       kick_s: 0.03       # ... for this long [s]
       output_cutoff_hz: 20.0  # the kind's output low-pass [Hz] (0: none), below half controller.rate_hz
+
+  governor:
+    # The chatter governor (pendctl/control/governor.py, docs/robust-default.md): the feedback's
+    # bound contracts while the valve command oscillates above highpass_hz, and widens when quiet.
+    # The loop tolerates a drive gain g x the design's for ~24 ms / g of I/O delay; a real
+    # proportional valve past its fine-metering zone has 5-10x the null's gain, so a few ms of
+    # delay make a large command a limit cycle. Off, or never contracted: the ungoverned command.
+    enabled: true
+    highpass_hz: 4.0     # separates oscillation (6-20 Hz) from balancing (a flick's recovery: 1-3 Hz) [Hz]
+    rms_hz: 1.5          # corner of the high-passed command's mean square [Hz]
+    threshold: 0.4       # RMS of the high-passed command that contracts the bound [V] (calm: ~0.2 V)
+    floor: 1.0           # the narrowest bound [V from the null]: what holds the pendulum with delay
+    contract_rate: 3.0   # while oscillating the bound falls as exp(-contract_rate t) [1/s]
+    recover_rate: 0.3    # while quiet it widens at this rate [V/s], to no bound past its ceiling
 
 limits:
   stroke: 0.2          # trip when the slider is farther than this from the centre [m] (< stroke/2)

@@ -20,6 +20,7 @@ from pendctl.config.controller import (
     FRICTION_KINDS,
     ControllerConfig,
     FrictionCompensationConfig,
+    GovernorConfig,
     LqrConfig,
     PdConfig,
 )
@@ -43,7 +44,7 @@ from pendctl.config.valve import ValveConfig
 __all__ = [
     "CHANNELS", "EXPERIMENTS", "FRICTION_KINDS", "GAIN_UNITS", "STATE_NAMES", "STATE_UNITS", "BackendConfig",
     "ChannelConfig", "Config", "ControllerConfig", "DaemonConfig", "EstimatorConfig",
-    "FrictionCompensationConfig", "FrictionConfig", "IdentConfig",
+    "FrictionCompensationConfig", "FrictionConfig", "GovernorConfig", "IdentConfig",
     "KalmanConfig", "LimitsConfig", "LoadedConfig", "LqrConfig", "NonNegFloat",
     "Pcl812Config", "PdConfig", "PlantConfig", "PosFloat", "RealtimeConfig", "RigChannelConfig",
     "RigConfig", "RigSensorsConfig", "Section", "SensorsConfig", "SimConfig", "ValveConfig",

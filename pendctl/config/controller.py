@@ -204,6 +204,36 @@ class FrictionCompensationConfig(Section):
         return 0.0
 
 
+class GovernorConfig(Section):
+    """The chatter governor: the feedback's bound contracts while the valve command oscillates.
+
+    A loop designed on the paper's (1) tolerates a drive gain g over the design's for an I/O
+    delay of about 24 ms / g (its margins: 24 ms at g 1, 12 at 2, 6 at 4); a proportional valve
+    past its fine-metering zone has 5-10x the null's flow gain, so with a few ms of delay a large
+    command is a limit cycle. A static bound small enough for that leaves too little for a flick
+    on a linear drive. The governor keeps the bound wide while the command is smooth and
+    contracts it while the command's content above highpass_hz stays above threshold, down to
+    floor; it widens again at recover_rate once the command is quiet. pendctl/control/governor.py
+    """
+
+    enabled: bool = True
+    # the high-pass that separates oscillation from balancing [Hz], [0.5, 50] (below half rate_hz,
+    # checked below): a flick's recovery is 1-3 Hz, the delayed loop's limit cycle 6-20 Hz
+    highpass_hz: Annotated[float, between(0.5, 50.0)] = 4.0
+    # the corner of the high-passed command's mean square [Hz], [0.1, 20] (below half rate_hz):
+    # how quickly the governor sees an oscillation start and end
+    rms_hz: Annotated[float, between(0.1, 20.0)] = 1.5
+    # RMS of the high-passed command above which the bound contracts [V], (0, 5]: a calm loop's
+    # valve noise is ~0.2 V RMS, a limit cycle's 1-3 V
+    threshold: Annotated[float, between(0.0, 5.0, lo_open=True)] = 0.4
+    # the narrowest bound [V from the null], (0, 5]: what the pendulum needs to stay up with delay
+    floor: Annotated[float, between(0.0, 5.0, lo_open=True)] = 1.0
+    # contraction while oscillating [1/s], (0, 100]: the bound falls as exp(-contract_rate t)
+    contract_rate: Annotated[float, between(0.0, 100.0, lo_open=True)] = 3.0
+    # recovery while quiet [V/s], (0, 100]
+    recover_rate: Annotated[float, between(0.0, 100.0, lo_open=True)] = 0.3
+
+
 class ControllerConfig(Section):
     # control loop rate [Hz], [20, 2000]: below ~20 Hz the loop cannot stabilise the 7.4 rad/s
     # unstable pole through the 8.3 rad/s valve lag (a period would be a third of the pole's time
@@ -223,6 +253,7 @@ class ControllerConfig(Section):
     # delay"). The estimator is fed the bounded command, the one the valve gets
     output_limit: Annotated[float, between(0.0, 5.0, lo_open=True)] | None = None
     friction_compensation: FrictionCompensationConfig = FrictionCompensationConfig()
+    governor: GovernorConfig = GovernorConfig()
 
     @model_validator(mode="after")
     def _gain_len(self) -> ControllerConfig:
@@ -247,6 +278,15 @@ class ControllerConfig(Section):
             if fc.kind == "stick" and hz >= 0.5 * self.rate_hz:
                 raise ValueError(f"friction_compensation.stick.{name}: got {hz}, expected below half "
                                  f"rate_hz ({0.5 * self.rate_hz:g} Hz): a filter sampled once a period")
+        gov = self.governor
+        for name in ("highpass_hz", "rms_hz"):
+            hz = getattr(gov, name)
+            if gov.enabled and hz >= 0.5 * self.rate_hz:
+                raise ValueError(f"governor.{name}: got {hz}, expected below half rate_hz "
+                                 f"({0.5 * self.rate_hz:g} Hz): a filter sampled once a period")
+        if gov.enabled and self.output_limit is not None and gov.floor >= self.output_limit:
+            raise ValueError(f"governor.floor: got {gov.floor}, expected below output_limit "
+                             f"({self.output_limit:g} V): the bound could never contract")
         k = fc.knocker
         if fc.kind == "knocker" and not period * (1 - 1e-9) <= k.width_s < k.interval_s:
             raise ValueError(f"friction_compensation.knocker.width_s: got {k.width_s}, expected at least "

@@ -30,6 +30,7 @@ from pendctl.config import CHANNELS, Config
 from pendctl.control.estimator import DerivativeEstimator, KalmanEstimator, kalman_gain
 from pendctl.control.feedback import StateFeedback
 from pendctl.control.friction import FrictionCompensator
+from pendctl.control.governor import ChatterGovernor
 from pendctl.control.safety import (
     FAULT,
     IDLE,
@@ -72,6 +73,13 @@ class ControlCycle:
             cfg, 1.0 / params.force_per_volt + self.feedback.dp_gain / params.A,
             self.report.K.ravel().tolist(), params.A)
         self.valve = ValveOutput(cfg.valve)
+        vc = cfg.valve
+        # contracts from the output_limit, or from the valve's largest excursion (a wider bound acts on
+        # nothing); its bound applies while RUNNING only, reset with the friction compensator
+        self.governor = ChatterGovernor(
+            cfg.controller.governor,
+            cfg.controller.output_limit if cfg.controller.output_limit is not None
+            else max(vc.max_voltage - vc.null_voltage, vc.null_voltage - vc.min_voltage), self.period)
         self.limits = LimitCheck(cfg.limits, cfg.controller.slider_reference)
         self.window = ArmingWindow(cfg.limits, self.period, cfg.controller.slider_reference)
         self.latch = FaultLatch()
@@ -154,22 +162,28 @@ class ControlCycle:
                                                    "window_s": self.swings.window, "valve_v": v})
             self.u = v - self.valve.null
             self.valve_v = v
+            if exp is None:
+                self.governor.observe(self.u)
             return v
         if not self.bring_up and self.window.update(s.q1, s.q2):  # IDLE: arm once held in the window
             self.state = RUNNING
             self.arms += 1
             self.friction.reset()
+            self.governor.clear()
             self.swings.clear()
             v = self.valve.command(self._command(x))
             self.swings.command(v, t)
             self.u = v - self.valve.null
             self.valve_v = v
+            self.governor.observe(self.u)
             return v
         return self._hold_null()
 
     def _command(self, x: list[float]) -> float:
         """RUNNING only: the state feedback plus the friction compensator's bounded share [V]."""
         u = self.feedback.update(x)
+        b = self.governor.bound
+        u = b if u > b else (-b if u < -b else u)
         return u + self.friction.update(x, u)
 
     def _hold_null(self) -> float:
@@ -188,6 +202,7 @@ class ControlCycle:
         self.window.clear()
         self._stop_experiment(f"trip: {reason}")
         self.friction.reset()
+        self.governor.clear()
         self.swings.clear()
         return self._hold_null()
 
@@ -238,6 +253,7 @@ class ControlCycle:
         self.latch.reset()
         self.window.clear()
         self.friction.reset()
+        self.governor.clear()
         self.overruns.clear()
         self.swings.clear()
         self.primed = False
@@ -305,6 +321,8 @@ class ControlCycle:
             "rail": {"channel": CHANNELS[rail], "volts": self.volts[rail]} if rail >= 0 else None,
             "estimate": list(self.x),
             "valve_v": self.valve_v,
+            # the chatter governor's bound on the feedback [V from the null]; None: not contracted
+            "governor_bound_v": self.governor.bound if self.governor.contracted else None,
             "window": {"inside": rail < 0 and self.window.inside(s.q1, s.q2),
                        "held_s": self.window.held * self.period,
                        "need_s": self.cfg.limits.arm_hold_s},

@@ -69,6 +69,8 @@ def unsupported(cfg: Config, rig: SimRig) -> str:
     if kind != "none":
         return (f"controller.friction_compensation.kind {kind}: the batch path mirrors plain state "
                 "feedback only")
+    if cfg.controller.governor.enabled:
+        return "controller.governor.enabled: the batch path mirrors an ungoverned bound only"
     return ""
 
 
