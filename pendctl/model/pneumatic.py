@@ -464,6 +464,69 @@ class PneumaticPlant(SliderPendulum):
         return max(1, math.ceil(duration * rate / LAMINAR_STIFF_H - 1e-9))
 
     # ------------------------------------------------------------------ integration
+    def _step(self, s: tuple, x: float, xd: float, c: float, h: float) -> tuple:
+        """One RK4 sub-step of length h from s = (q1, v1, q2, w2, z, pa, pb), the spool at
+        (x, xd) heading for c; no piston work if it starts pressed on a cap. The slow path
+        (impacts only) of the loop in :meth:`advance`, same stages, then the clips."""
+        q1, v1, q2, w2, z, pa, pb = s
+        accel, rates, edges, area = self._accel, self._rates, self._edges, self._area
+        end = self._half_stroke
+        m = self._spool_m
+        e = x - c
+        p00, p01, _, _ = expm2(m, 0.5 * h)
+        f00, f01, _, _ = expm2(m, h)
+        g0, gm, g1 = edges(x), edges(c + p00 * e + p01 * xd), edges(c + f00 * e + f01 * xd)
+        hh, h6 = 0.5 * h, h / 6.0
+        a1, b1, c1 = accel(q2, v1, w2, area * (pa - pb), z)
+        w = 0.0 if (q1 >= end or q1 <= -end) and v1 == 0.0 and a1 * q1 > 0.0 else 1.0
+        ra1, rb1 = rates(q1, v1, pa, pb, *g0)
+        v2, w2b = v1 + hh * a1, w2 + hh * b1
+        pa2, pb2 = pa + hh * ra1, pb + hh * rb1
+        a2, b2, c2 = accel(q2 + hh * w2, v2, w2b, area * (pa2 - pb2), z + hh * c1)
+        ra2, rb2 = rates(q1 + hh * v1, w * v2, pa2, pb2, *gm)
+        v3, w3 = v1 + hh * a2, w2 + hh * b2
+        pa3, pb3 = pa + hh * ra2, pb + hh * rb2
+        a3, b3, c3 = accel(q2 + hh * w2b, v3, w3, area * (pa3 - pb3), z + hh * c2)
+        ra3, rb3 = rates(q1 + w * hh * v2, w * v3, pa3, pb3, *gm)
+        v4, w4 = v1 + h * a3, w2 + h * b3
+        pa4, pb4 = pa + h * ra3, pb + h * rb3
+        a4, b4, c4 = accel(q2 + h * w3, v4, w4, area * (pa4 - pb4), z + h * c3)
+        ra4, rb4 = rates(q1 + w * h * v3, w * v4, pa4, pb4, *g1)
+        q1 += h6 * (v1 + 2.0 * (v2 + v3) + v4)
+        v1 += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        q2 += h6 * (w2 + 2.0 * (w2b + w3) + w4)
+        w2 += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        pa += h6 * (ra1 + 2.0 * (ra2 + ra3) + ra4)
+        pb += h6 * (rb1 + 2.0 * (rb2 + rb3) + rb4)
+        if self.friction_on:
+            z0 = self._z0
+            z += h6 * (c1 + 2.0 * (c2 + c3) + c4)
+            z = z0 if z > z0 else (-z0 if z < -z0 else z)
+        if q1 > end or q1 < -end:
+            q1, v1 = self._end_stop(q1, v1)
+        return q1, v1, q2, w2, z, pa, pb
+
+    def _split_at_cap(self, start: tuple, q1_past: float, c: float, h: float) -> tuple:
+        """The chamber pressures (pa, pb) of a sub-step in which the slider reached a cap,
+        redone in two parts: free up to the moment it got there (linear in position between
+        the sub-step's ends), stopped on it after, so the pressures see the piston's work up
+        to the cap and none past it. The mechanics keep the whole sub-step's result, clamped,
+        as the first-order drive's do (the shared SliderPendulum code)."""
+        q1, x, xd = start[0], start[7], start[8]
+        cap = self._half_stroke if q1_past > 0.0 else -self._half_stroke
+        f = (cap - q1) / (q1_past - q1)
+        f = 0.0 if f < 0.0 else (1.0 if f > 1.0 else f)
+        s = self._step(start[:7], x, xd, c, f * h)
+        q1, v1 = s[0], s[1]
+        if -self._half_stroke < q1 < self._half_stroke:  # the linear estimate fell just short
+            q1 = cap
+        if v1 * q1 > 0.0:
+            v1 = 0.0
+        e = x - c
+        f00, f01, f10, f11 = expm2(self._spool_m, f * h)
+        x, xd = c + f00 * e + f01 * xd, f10 * e + f11 * xd
+        return self._step((q1, v1, *s[2:]), x, xd, c, (1.0 - f) * h)[5:]
+
     def advance(self, duration: float, volts: float) -> None:
         """Hold the valve command for ``duration`` seconds (zero-order hold).
 
@@ -495,6 +558,7 @@ class PneumaticPlant(SliderPendulum):
         xd = self.spool_rate
         g1p, g1m = edges(x)
         for _ in range(n):
+            start = (q1, v1, q2, w2, z, pa, pb, x, xd)
             e = x - c
             xm = c + p00 * e + p01 * xd
             x, xd = c + f00 * e + f01 * xd, f10 * e + f11 * xd
@@ -528,6 +592,8 @@ class PneumaticPlant(SliderPendulum):
                 z += h6 * (c1 + 2.0 * (c2 + c3) + c4)
                 z = z0 if z > z0 else (-z0 if z < -z0 else z)
             if q1 > end or q1 < -end:
+                if m == 1.0 and -end < start[0] < end:  # it hit the cap within this sub-step
+                    pa, pb = self._split_at_cap(start, q1, c, h)
                 q1, v1 = self._end_stop(q1, v1)
             if q2 > stop or q2 < -stop:
                 q2, w2 = self._pendulum_stop(q2, w2)
