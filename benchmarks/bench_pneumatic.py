@@ -106,12 +106,13 @@ def tables() -> None:
                 f = small_signal_fit(params, pn, hold, levels=levels)
                 print(f"{hold:>8} {fric:>9} {f.tau:8.3f} {f.K:9.3g} {f.tau / p.tau:9.2f} {f.K / p.K:8.2f} "
                       f"{f.vaf:7.4f}  +-{levels[0]:g} V")
-    print("\nby supply pressure (gauge), mid-stroke, friction off")
+    print(f"\nby supply pressure (gauge), mid-stroke, friction off, +-{CALIBRATION_LEVELS[0]:g} V")
     print(f"{'supply':>7} {'loop tau':>9} {'loop K':>9} {'blocked tau':>12} {'blocked K':>10} "
           f"{'null p':>7} {'air spring':>11}")
     for bar in (4, 5, 6, 7):
         q = replace(pn, supply_pressure=bar * 1e5)
-        fl, fb = small_signal_fit(p, q, "loop"), small_signal_fit(p, q, "blocked")
+        fl = small_signal_fit(p, q, "loop", levels=CALIBRATION_LEVELS)
+        fb = small_signal_fit(p, q, "blocked", levels=CALIBRATION_LEVELS)
         plant = PneumaticPlant(p, q)
         print(f"{bar:5d} b {fl.tau:9.3f} {fl.K:9.3g} {fb.tau:12.3f} {fb.K:10.3g} "
               f"{plant.null_pressure / 1e5:5.2f} b {air_spring_hz(plant):8.2f} Hz")

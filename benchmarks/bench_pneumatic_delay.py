@@ -47,7 +47,7 @@ from pendctl.simulate import simulate  # noqa: E402
 
 CONFIG = ROOT / "config" / "pendulum.yaml"
 RIGS = {"nominal": [], "spool 60 Hz": ["rig.spool_cutoff_hz=60"],
-        "dead volume x0.5": ["rig.pneumatic.dead_volume_a=3.5e-5", "rig.pneumatic.dead_volume_b=3.5e-5"]}
+        "dead volume x0.5": ["rig.pneumatic.dead_volume_a=2.525e-5", "rig.pneumatic.dead_volume_b=2.525e-5"]}
 DELAYS = (0.0, 0.005, 0.01)
 FREQS = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 FLICKS = (0.5, -0.5, 1.0, -1.0)

@@ -155,13 +155,14 @@ def _goal(fc: float, dw: float, drive: str, after_s: float = 60.0):
 @pytest.mark.parametrize("dw", [0.5, -0.5])
 def test_at_2_n_it_meets_the_goal_where_plain_lqr_does_not(dw):
     """2 N, pneumatic drive: calm in 0.82 s, residual 0.16 deg, valve 0.24 V (seeds 1-3, both
-    signs); plain LQR never calms there (0.32-0.36 deg). On the first-order drive it meets the
-    goal too, with no margin to pin (0.1999 deg at seed 1: README), so that row is held to what
-    it achieves in tests/test_friction_comp.py."""
+    signs); plain LQR never calms there (0.28 deg at seed 1; 0.32-0.36 on the earlier edge). On
+    the first-order drive it meets the goal too, with no margin to pin (0.1999 deg at seed 1:
+    README), so that row is held to what it achieves in tests/test_friction_comp.py."""
     o = _goal(2.0, dw, "pneumatic")
     assert o.meets() and o.residual_deg < 0.18, o
     plain = goal_case([*friction_sets(2.0), "rig.drive=pneumatic"], dw=dw, seed=1, after_s=60.0)
-    assert not plain.meets() and plain.residual_deg > 0.3, plain
+    # 0.275 deg on the catalogue-curve drive (0.32-0.36 on the earlier fine-metering edge)
+    assert not plain.meets() and plain.residual_deg > 0.25, plain
 
 
 @pytest.mark.slow

@@ -126,9 +126,19 @@ def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
     rig = SimRig(cfg)
     rig.plant = PneumaticPlant(rig.plant.params)
     rig.plant.set_state((0.0, 0.0, 0.0, 0.0, 0.0))
-    s = simulate(cfg, 12.0, [(2.0, dw)], backend=SimBackend(cfg, rig=rig, mode="lockstep")).summary()
+    r = simulate(cfg, 12.0, [(2.0, dw)], backend=SimBackend(cfg, rig=rig, mode="lockstep"))
+    s = r.summary()
     assert not s["fell"] and s["settle_s"] is not None and s["settle_s"] <= FIG4_CALM_S, s
-    assert s["valve_std_v"] < VALVE_STD_MAX_V and s["valve_hf_share"] < VALVE_HF_MAX, s
+    assert s["valve_std_v"] < VALVE_STD_MAX_V, s
+    # no chatter behind it: on this drive the valve's slow wander is smaller than on (1) (0.13
+    # of its variance below 5 Hz against 0.45), so most of it is sensor noise above 40 Hz (0.63)
+    # and the share above 5 Hz (0.86) says nothing; a chatter would fill 5-40 Hz (0.24 measured)
+    t0, t1 = s["valve_window_s"]
+    t, v = r.column("t_s"), r.column("valve_v")
+    x = v[(t >= t0) & (t < t1)]
+    power = np.abs(np.fft.rfft(x - x.mean())) ** 2
+    freq = np.fft.rfftfreq(x.size, t[1] - t[0])
+    assert power[(freq > 5.0) & (freq < 40.0)].sum() < 0.35 * power.sum(), s
 
 
 def _band_share(r, t0: float, t1: float, band: tuple[float, float]) -> float:

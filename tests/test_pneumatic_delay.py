@@ -54,7 +54,7 @@ def test_pneumatic_with_5_ms_delay_chatters_unbounded_and_is_quiet_with_output_l
 @pytest.mark.parametrize("sets", [
     ["rig.delay_s=0.01"],  # unbounded: the stroke trip
     ["rig.spool_cutoff_hz=60"],
-    ["rig.pneumatic.dead_volume_a=3.5e-5", "rig.pneumatic.dead_volume_b=3.5e-5"],
+    ["rig.pneumatic.dead_volume_a=2.525e-5", "rig.pneumatic.dead_volume_b=2.525e-5"],
 ])
 def test_the_bound_holds_the_nearby_pneumatic_rigs_after_a_1_rad_s_flick(sets):
     r, v = _valve_after([*sets, "controller.output_limit=1.5"], flick=-1.0)

@@ -26,14 +26,16 @@ from bench_stick_slip import measured_deg, predicted_deg
 # Measured ratios (benchmarks/bench_stick_slip.py: measured / predicted, seed 1, both signs,
 # 30 s): plain LQR 1.03-1.04 at 2/5/10 N; two other weightings 0.94-0.97; the filtered
 # derivative 1.05/0.99 at 2/5 N (at 10 N it falls: 4.1 deg predicted, past what design
-# vouches for); the pneumatic drive 1.34/1.30/1.25; kind stick 1.07/0.80/0.74 (no pull-back)
+# vouches for); the pneumatic drive 1.13/0.98/0.80 (its valve's gain grows with the command, the
+# catalogue's flow curve; 1.34/1.30/1.25 on the earlier fine-metering edge); kind stick
+# 1.07/0.80/0.74 (no pull-back)
 @pytest.mark.slow
 @pytest.mark.parametrize("sets,fcs,lo,hi", [
     ([], (2.0, 5.0, 10.0), 0.97, 1.08),
     (["estimator.kind=filtered_derivative"], (2.0, 5.0), 0.95, 1.10),
     (["controller.lqr.input_max=0.6"], (2.0, 5.0, 10.0), 0.90, 1.05),
     (["controller.lqr.state_max=[0.08,0.4,0.008,1.2,1.6e5]"], (2.0, 5.0, 10.0), 0.90, 1.05),
-    (["rig.drive=pneumatic"], (2.0, 5.0, 10.0), 1.20, 1.40),
+    (["rig.drive=pneumatic"], (2.0, 5.0, 10.0), 0.75, 1.20),
     (["controller.friction_compensation.kind=stick"], (2.0, 5.0, 10.0), 0.68, 1.12),
 ], ids=["plain", "filtered-derivative", "input_max-0.6", "angle-weight-x2", "pneumatic", "stick"])
 def test_the_prediction_is_the_residual_the_rig_shows(sets, fcs, lo, hi):
