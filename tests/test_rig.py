@@ -139,6 +139,28 @@ def test_the_shipped_pneumatic_comments_name_the_models_values():
         assert float(m.group(1)) == pytest.approx(getattr(pn, key), rel=2e-3), key
 
 
+@pytest.mark.parametrize("table,says", [
+    ("[[0,0],[5,0.9]]", "expected [5, 1]"),
+    ("[[0.1,0],[5,1]]", "expected [0, 0]"),
+    ("[[0,0],[2,0.5],[1,0.6],[5,1]]", "rise strictly"),
+    ("[[0,0],[2,0.5],[3,0.4],[5,1]]", "never falls"),
+    ("[[0,0],[5,1,2]]", "[volts, share] pairs"),
+    ("[[0,0],[1,.nan],[5,1]]", "finite"),
+])
+def test_a_bad_flow_curve_is_one_line_naming_the_key(table, says):
+    with pytest.raises(ConfigError) as err:
+        load_config(CONFIG, [f"rig.pneumatic.flow_curve={table}"])
+    line = err.value.lines
+    assert len(line) == 1 and "rig.pneumatic.flow_curve" in line[0] and says in line[0], line
+
+
+def test_a_flow_curve_given_in_the_config_reaches_the_plant():
+    cfg = load("rig.drive=pneumatic", "rig.pneumatic.flow_curve=[[0,0],[1,0.2],[5,1]]",
+               "rig.pneumatic.flow_scale=0.9")
+    pn = SimRig(cfg).plant.pneumatic
+    assert pn.flow_curve == ((0.0, 0.0), (1.0, 0.2), (5.0, 1.0)) and pn.flow_scale == 0.9
+
+
 def test_rig_drive_pneumatic_builds_the_pneumatic_plant_from_the_rig():
     cfg = load("rig.drive=pneumatic", "rig.supply_pressure=5e5", "rig.spool_cutoff_hz=80",
                "rig.pneumatic.dead_volume_a=6e-5", "rig.K=9e4")

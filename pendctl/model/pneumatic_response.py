@@ -125,7 +125,7 @@ def steady_state(plant: PneumaticPlant, u: float, blocked: bool = False) -> tupl
     """(dp [Pa], slider velocity [m/s]) the drive settles to under a constant command u [V
     from the null]: the slider at its terminal velocity against viscous friction b (and the
     Coulomb force when friction is on), or clamped. The chamber rates vanish where
-    R T (a_in m_in - a_out m_out) = +-a p A v, whatever the volumes, so this is algebraic."""
+    R T a (m_in - m_out) = +-a_w p A v, whatever the volumes, so this is algebraic."""
     pn = plant.pneumatic
     x = plant._command(u)
     patm = pn.atmosphere
