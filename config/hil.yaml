@@ -166,6 +166,7 @@ estimator:
     slider_noise: 1.2e-4     # measurement noise of q1 [m]
     angle_noise: 5.5e-4      # measurement noise of q2 [rad]
     dp_noise: 1.2e3          # measurement noise of dp [Pa]
+    riccati_floor: 1.0e-12   # process-noise floor, fraction of trace(Qd) on every state [-] (pendulum.yaml)
 
 controller:
   rate_hz: 200.0       # control loop rate [Hz]

@@ -150,6 +150,14 @@ estimator:
     slider_noise: 1.2e-4     # measurement noise of q1 [m]
     angle_noise: 5.5e-4      # measurement noise of q2 [rad]
     dp_noise: 1.2e3          # measurement noise of dp [Pa]
+    riccati_floor: 1.0e-12   # process-noise floor: this fraction of trace(Qd) on every state's
+                             # diagonal of Qd [-], [0, 1e-6]. The noises above leave the slider and
+                             # the angle none of their own (Qd rank 3), and scipy's Riccati solver
+                             # then fails on some weights (0: none; preflight says so in one line).
+                             # A TUNING: trace(Qd) is dp's Pa^2, so 1e-12 is 1.84e-6 on every state,
+                             # a 1.4 mm / 1.4 mrad walk per period on the slider and the angle.
+                             # 1e-12: PM 56.4 deg at 6.64 Hz, delay margin 23.6 ms; 0: 56.4 deg at
+                             # 6.18 Hz, 25.4 ms (`pendctl design --set estimator.kalman.riccati_floor=0`)
 
 controller:
   rate_hz: 200.0       # control loop rate [Hz]

@@ -162,17 +162,27 @@ def preflight(lc: LoadedConfig, *, daemon: bool = True, host: bool = True,
     (`start` does; `check-config` only checks that it could).
     """
     from pendctl.control.cycle import ControlCycle
-    from pendctl.control.estimator import kalman_gain
+    from pendctl.design.kalman import kalman_gain
     from pendctl.model import PlantParams
 
     cfg = lc.config
     report = checked_design(lc)
     period = 1.0 / cfg.controller.rate_hz
     if cfg.estimator.kind == "kalman":
-        _numeric(lc, "the Kalman gain", ["plant.{m1, m2, L, J, tau}", "controller.rate_hz",
-                                         "estimator.kalman.*"],
+        def filter_problem(M: Any) -> str:
+            """A Riccati "solution" whose filter diverges is the solver's loss of accuracy (noise
+            weights many decades apart, estimator.kalman.riccati_floor 0): not a filter to run."""
+            bad = _finite(M)
+            if not bad:
+                rho = float(np.abs(np.linalg.eigvals((np.eye(M.shape[0]) - M @ report.C) @ report.Ad)).max())
+                if not rho < 1.0:
+                    bad = (f"the filter's error dynamics are unstable, |z|max {rho:.4f}: the Riccati "
+                           "solve lost its accuracy")
+            return bad
+
+        _numeric(lc, "the Kalman gain", [PLANT_KEYS, "controller.rate_hz", "estimator.kalman.*"],
                  lambda: kalman_gain(report.Ad, report.Bd, report.C, cfg.estimator, period,
-                                     PlantParams.from_config(cfg)), _finite)
+                                     PlantParams.from_config(cfg)), filter_problem)
     zeros = _zeros(lc) if host and daemon else None
     cycle = _numeric(lc, "building the control cycle", [PLANT_KEYS, "controller.*", "estimator.*"],
                      lambda: ControlCycle(cfg, zeros, report))

@@ -12,8 +12,8 @@ import pytest
 import scipy.linalg
 
 from pendctl.control.cycle import ControlCycle
-from pendctl.control.estimator import kalman_gain
 from pendctl.design import design
+from pendctl.design.kalman import kalman_gain
 from pendctl.design.margins import (
     StateSpace,
     closed_loop_poles,

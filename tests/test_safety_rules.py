@@ -564,7 +564,8 @@ def test_a_single_non_finite_estimate_component_trips(state):
 
 def test_the_first_estimate_is_made_with_the_valve_at_its_null():
     """Before the first command the estimator's model must assume no command (u = 0 V)."""
-    from pendctl.control.estimator import KalmanEstimator, kalman_gain
+    from pendctl.control.estimator import KalmanEstimator
+    from pendctl.design.kalman import kalman_gain
     from pendctl.model import PlantParams
 
     cyc = _cycle()

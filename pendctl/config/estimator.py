@@ -26,6 +26,16 @@ class KalmanConfig(Section):
     slider_noise: Annotated[float, between(1.0e-9, 1.0)] = 1.2e-4  # measurement noise of q1 [m]
     angle_noise: Annotated[float, between(1.0e-9, 1.0)] = 5.5e-4  # measurement noise of q2 [rad]
     dp_noise: Annotated[float, between(1.0e-3, 1.0e7)] = 1.2e3  # measurement noise of dp [Pa]
+    # process-noise floor: riccati_floor * trace(Qd) added to every diagonal of the discretised
+    # process noise Qd, as a fraction of its trace (dimensionless). The three noises above give a Qd
+    # of rank 3 (none on the slider or the angle themselves), and scipy's Riccati solver then fails
+    # or returns a diverging filter on 9 % of noise settings drawn within 6 decades of the shipped
+    # ones (1 in 500 within 2; with the floor 1.4 % and none); the floor makes Qd full rank. It
+    # tunes the filter: trace(Qd) is dp's Pa^2, so 1e-12 is 1.84e-6 on every state of the shipped
+    # model, a 1.4 mm and 1.4 mrad walk per period on the slider and the angle. [0, 1e-6]: 0 is
+    # none (preflight refuses, in one line, a filter the solver cannot give); at 1e-6 the slider
+    # walks 1.4 m a period
+    riccati_floor: Annotated[float, between(0.0, 1.0e-6)] = 1.0e-12
 
 
 class EstimatorConfig(Section):

@@ -27,7 +27,7 @@ import math
 from typing import Any
 
 from pendctl.config import CHANNELS, Config
-from pendctl.control.estimator import DerivativeEstimator, KalmanEstimator, kalman_gain
+from pendctl.control.estimator import DerivativeEstimator, KalmanEstimator
 from pendctl.control.feedback import StateFeedback
 from pendctl.control.friction import FrictionCompensator
 from pendctl.control.safety import (
@@ -43,6 +43,7 @@ from pendctl.control.safety import (
 from pendctl.control.sensors import SensorMap, Zeros
 from pendctl.control.valve import ValveOutput
 from pendctl.design import DesignReport, design
+from pendctl.design.kalman import kalman_gain
 from pendctl.model import PlantParams
 
 POSE = 2  # CHANNELS[:POSE] are the slider and the angle: a rail there in IDLE is "not armable"

@@ -1,7 +1,8 @@
 """Full state x = [q1, q1', q2, q2', dp] from the measurements [q1, q2, dp].
 
 Two kinds: the filtered ("dirty") derivative, which needs no model, and a
-steady-state Kalman filter on the same ZOH model the LQR was designed on.
+steady-state Kalman filter on the same ZOH model the LQR was designed on (its gain is
+designed in :mod:`pendctl.design.kalman`).
 Both are primed from a measurement before the first command, so arming is
 bumpless: no derivative kick from a zero initial state.
 """
@@ -11,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg
 
 from pendctl.config import EstimatorConfig
 
@@ -85,32 +85,6 @@ class DerivativeEstimator:
         x[3] = self._d2.update(q2)
         x[4] = dp
         return x
-
-
-def kalman_gain(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, cfg: EstimatorConfig,
-                period: float, params) -> np.ndarray:
-    """Steady-state (current-estimator) gain M, x+ = x- + M (y - C x-).
-
-    Process noise enters as a force on the slider, a torque on the pendulum and
-    a disturbance on dp, each held over the period; measurement noise per channel.
-    """
-    k = cfg.kalman
-    n = Ad.shape[0]
-    # map (force, torque, dp disturbance) into state derivatives through the linear model
-    m11 = params.m1 + params.m2
-    m22 = params.m2 * params.L**2 + params.J
-    m12 = params.m2 * params.L
-    det = m11 * m22 - m12**2
-    G = np.zeros((n, 3))
-    G[1, 0], G[3, 0] = m22 / det, m12 / det  # force on the slider
-    G[1, 1], G[3, 1] = m12 / det, m11 / det  # torque on the pendulum
-    G[4, 2] = 1.0 / params.tau  # dp disturbance through the lag
-    Qc = np.diag([k.force_noise**2, k.torque_noise**2, k.pressure_noise**2])
-    Qd = G @ Qc @ G.T * period  # first-order discretisation of the process noise
-    Qd += np.eye(n) * 1e-12 * np.trace(Qd)  # keep the DARE well posed
-    Rd = np.diag([k.slider_noise**2, k.angle_noise**2, k.dp_noise**2])
-    P = scipy.linalg.solve_discrete_are(Ad.T, C.T, Qd, Rd)  # a-priori covariance
-    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rd)
 
 
 class KalmanEstimator:

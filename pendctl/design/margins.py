@@ -32,7 +32,7 @@ import scipy.linalg
 import scipy.optimize
 
 from pendctl.config import Config
-from pendctl.control.estimator import kalman_gain
+from pendctl.design.kalman import kalman_gain
 from pendctl.model import PlantParams
 
 
