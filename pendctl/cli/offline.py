@@ -113,13 +113,16 @@ def cmd_design(args: argparse.Namespace) -> int:
         _writable(args.plot, "--plot")
     m = margins(lc.config, r)
     stuck = stuck_phase(lc.config, r)
+    truth, limits = _truth(lc.config, r)
     if args.plot:
         from pendctl.plot_margins import plot_margins
 
         plot_margins(m, args.plot, title=f"pendctl design: {lc.path.name}")
     if args.json:
         print(json.dumps({**r.to_json(), "margins": m.to_json(),
-                          "stick_slip": None if stuck is None or not r.stable else stuck.to_json()}))
+                          "truth": None if truth is None else {**truth.to_json(), "large_signal": limits},
+                          "stick_slip": None if stuck is None or not r.stable else stuck.to_json()},
+                         default=float))
         return 0
     c = r.controllable
     print(f"open-loop poles [rad/s]: {_fmt_poles(r.poles_open)}")
@@ -135,6 +138,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     print(f"closed-loop poles, continuous equivalent ln(z)/T [rad/s]: "
           f"{_fmt_poles(r.poles_closed_continuous)}")
     _print_margins(m)
+    if truth is not None:
+        _print_truth(m, truth, limits)
     _print_stick_slip(stuck, r.stable, lc.config.limits.angle)
     if args.plot:
         print(f"wrote {args.plot}")
@@ -180,17 +185,18 @@ def _print_stick_slip(stuck, stable: bool, angle_limit: float) -> None:
           f"{math.degrees(peak):.2f} deg peak tilt ({how})")
 
 
-def _print_margins(m) -> None:
-    """Loop as run beside full-state feedback, one margin a line."""
-    def gain(g):
-        return "none" if g is None else f"{g:.3g} ({20 * math.log10(g):+.1f} dB)"
+def _gain(g) -> str:
+    return "none" if g is None else f"{g:.3g} ({20 * math.log10(g):+.1f} dB)"
 
+
+def _margin_rows(loops) -> list[tuple[str, list[str]]]:
+    """One margin a line, a column per loop."""
     def cols(f):
-        return [f(x) if x.stable else "unstable" for x in (m.loop, m.full_state)]
+        return [f(x) if x.stable else "unstable" for x in loops]
 
-    rows = [
-        ("gain margin, lower", cols(lambda x: gain(x.gain_lower))),
-        ("gain margin, upper", cols(lambda x: gain(x.gain_upper))),
+    return [
+        ("gain margin, lower", cols(lambda x: _gain(x.gain_lower))),
+        ("gain margin, upper", cols(lambda x: _gain(x.gain_upper))),
         ("phase margin", cols(lambda x: "none" if x.phase_deg is None else
                               f"{x.phase_deg:.1f} deg at {x.crossover_rad_s / (2 * math.pi):.2f} Hz")),
         ("delay margin", cols(lambda x: "none" if x.delay_s is None else
@@ -198,19 +204,76 @@ def _print_margins(m) -> None:
         ("modulus margin min|1+L|", cols(lambda x: f"{x.modulus:.3f} (Ms {1 / x.modulus:.2f}) at "
                                          f"{x.modulus_rad_s / (2 * math.pi):.1f} Hz")),
     ]
+
+
+def _print_check(side: str, x, c: dict, extra: str = "") -> None:
+    if not x.stable:
+        print(f"  {side}: the closed loop is unstable; no margins")
+        return
+    verdict = "eigenvalues agree" if c["agree"] else "EIGENVALUES DISAGREE"
+    tau = "none" if c["delay_s"] is None else f"{c['delay_s'] * 1e3:.1f} ms"
+    print(f"  {side}: {verdict}: gains {_gain(c['gain_lower'])} .. {_gain(c['gain_upper'])}, "
+          f"delay {tau} (ZOH, fractional{extra}), unstable from {c['unstable_at_samples']} added samples")
+
+
+def _print_margins(m) -> None:
+    """Loop as run beside full-state feedback, one margin a line."""
     print(f"stability margins at the plant input ({m.estimator} estimator in the loop as run):")
     print(f"  {'':24} {'loop as run':<28} full state")
-    for name, (a, b) in rows:
+    for name, (a, b) in _margin_rows((m.loop, m.full_state)):
         print(f"  {name:24} {a:<28} {b}")
     for side, key, x in (("loop as run", "loop_as_run", m.loop), ("full state", "full_state", m.full_state)):
-        c = m.checks[key]
-        if not x.stable:
-            print(f"  {side}: the closed loop is unstable; no margins")
-            continue
-        verdict = "eigenvalues agree" if c["agree"] else "EIGENVALUES DISAGREE"
-        tau = "none" if c["delay_s"] is None else f"{c['delay_s'] * 1e3:.1f} ms"
-        print(f"  {side}: {verdict}: gains {gain(c['gain_lower'])} .. {gain(c['gain_upper'])}, "
-              f"delay {tau} (ZOH, fractional), unstable from {c['unstable_at_samples']} added samples")
+        _print_check(side, x, m.checks[key])
+
+
+def _truth(cfg, r):
+    """(the loop as run on the rig's linearisation, its large-signal limits), or (None, None)
+    when the rig's linearisation is the design model's."""
+    from pendctl.control.safety import RAIL_BAND
+    from pendctl.design.truth import large_signal, rig_differs, truth_margins
+
+    if not rig_differs(cfg):
+        return None, None
+    t = truth_margins(cfg, r)
+    return t, large_signal(cfg, t.model, RAIL_BAND)
+
+
+def _print_truth(m, t, limits: dict) -> None:
+    """The same controller on the rig (rig:, the simulated truth) beside the design model."""
+    delay = t.model.delay_s
+    print(f"margins on the rig's own linearisation, the same controller as run (rig: {t.model.description}):")
+    print(f"  {'':24} {'design model (plant:)':<28} rig")
+    for name, (a, b) in _margin_rows((m.loop, t.loop)):
+        if name == "delay margin" and delay > 0.0 and t.loop.stable:
+            b += f" on top of rig.delay_s {delay * 1e3:g} ms"
+        print(f"  {name:24} {a:<28} {b}")
+    _print_check("rig", t.loop, t.check, f", on top of rig.delay_s {delay * 1e3:g} ms" if delay > 0.0 else "")
+    print("  large-signal limits on the command (the margins above are linear and do not see them):")
+    parts = []
+    region = limits["flow_gain_region"]
+    if region is not None:
+        lo, hi = region["lower_v"], region["upper_v"]
+        span = ("over the whole stroke" if lo is None and hi is None else
+                f"for {'the low rail' if lo is None else f'{lo:+.2f} V'} .. "
+                f"{'the high rail' if hi is None else f'{hi:+.2f} V'} about the null")
+        parts.append(f"the valve's flow gain stays within {region['ratio']:g}x of its null slope {span} "
+                     f"(up to {region['max_gain_ratio']:.1f}x past it)")
+    ol = limits["output_limit_v"]
+    parts.append("controller.output_limit null (no bound)" if ol is None else
+                 f"controller.output_limit +-{ol:g} V")
+    lo, hi = limits["rails_v"]
+    parts.append(f"the valve's rails {lo:+g} .. {hi:+g} V")
+    print(f"    {'; '.join(parts)}")
+    verdict = f"    the command is bounded by {limits['bound']}: +-{limits['bound_v']:.2f} V about the null"
+    if region is not None and limits["bound"] == "the valve's flow-gain region" and t.loop.stable:
+        up = t.loop.gain_upper
+        if up is not None and region["max_gain_ratio"] > up:
+            verdict += (f"; past it the flow gain (up to {region['max_gain_ratio']:.1f}x) exceeds the rig's "
+                        f"upper gain margin {up:.3g}: a command that leaves it can chatter")
+    print(verdict)
+    cw = limits["chatter_watch"]
+    print(f"    chatter watch: valve_chatter trips past {cw['max_valve_swings']} rail-to-rail swings (from "
+          f"below {cw['low_v']:g} V to above {cw['high_v']:g} V) in {cw['valve_swing_window_s']:g} s")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

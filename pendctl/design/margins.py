@@ -338,19 +338,22 @@ def delayed_closed_loop(plant_c: tuple[np.ndarray, np.ndarray], C: np.ndarray, c
 
 
 def eigen_delay_margin(plant_c: tuple[np.ndarray, np.ndarray], C: np.ndarray, ctrl: StateSpace,
-                       period: float, max_delay_s: float = 0.5, step_samples: float = 0.125) -> float | None:
-    """The smallest input delay [s] at which a closed-loop eigenvalue leaves the unit circle."""
+                       period: float, max_delay_s: float = 0.5, step_samples: float = 0.125,
+                       base_delay_s: float = 0.0) -> float | None:
+    """The smallest input delay [s], added to base_delay_s (a plant's own), at which a
+    closed-loop eigenvalue leaves the unit circle."""
     def stable_at(tau: float) -> bool:
-        return _spectral_radius(delayed_closed_loop(plant_c, C, ctrl, period, tau)) < 1.0
+        return _spectral_radius(delayed_closed_loop(plant_c, C, ctrl, period, base_delay_s + tau)) < 1.0
 
     grid = np.arange(0.0, max_delay_s + 1e-12, step_samples * period)
     return _first_unstable(stable_at, grid, 1e-9)
 
 
-def eigen_delay_samples(plant_c, C, ctrl: StateSpace, period: float, max_samples: int = 100) -> int | None:
-    """The fewest whole samples of added input delay that make the closed loop unstable."""
+def eigen_delay_samples(plant_c, C, ctrl: StateSpace, period: float, max_samples: int = 100,
+                        base_delay_s: float = 0.0) -> int | None:
+    """The fewest whole samples of input delay, added to base_delay_s, that make the closed loop unstable."""
     for d in range(max_samples + 1):
-        if _spectral_radius(delayed_closed_loop(plant_c, C, ctrl, period, d * period)) >= 1.0:
+        if _spectral_radius(delayed_closed_loop(plant_c, C, ctrl, period, base_delay_s + d * period)) >= 1.0:
             return d
     return None
 
@@ -377,14 +380,17 @@ class MarginReport:
                 "full_state": {**self.full_state.to_json(), "eigen_check": self.checks["full_state"]}}
 
 
-def _check(m: Margins, loop: StateSpace, ctrl: StateSpace, C: np.ndarray, report) -> dict[str, Any]:
-    """The same margins from closed-loop eigenvalues (ctrl fed y = C x), and whether they agree."""
-    T = 1.0 / report.rate_hz
+def eigen_check(m: Margins, loop: StateSpace, ctrl: StateSpace, C: np.ndarray,
+                plant_c: tuple[np.ndarray, np.ndarray], period: float,
+                base_delay_s: float = 0.0) -> dict[str, Any]:
+    """The same margins from closed-loop eigenvalues (ctrl fed y = C x of the continuous plant_c,
+    whose input is already delayed by base_delay_s), and whether they agree."""
+    T = period
     lo = up = tau = d = None
     if m.stable:
         lo, up = eigen_gain_margins(loop)
-        tau = eigen_delay_margin((report.A, report.B), C, ctrl, T)
-        d = eigen_delay_samples((report.A, report.B), C, ctrl, T)
+        tau = eigen_delay_margin(plant_c, C, ctrl, T, base_delay_s=base_delay_s)
+        d = eigen_delay_samples(plant_c, C, ctrl, T, base_delay_s=base_delay_s)
 
     def close(a, b, rel=1e-4) -> bool:
         return (a is None and b is None) or (a is not None and b is not None and abs(a - b) <= rel * abs(b))
@@ -395,6 +401,11 @@ def _check(m: Margins, loop: StateSpace, ctrl: StateSpace, C: np.ndarray, report
             and abs(m.delay_s - tau) <= T and math.floor(m.delay_s / T) + 1 == d))
     return {"gain_lower": lo, "gain_upper": up, "delay_s": tau, "unstable_at_samples": d,
             "agree": bool(agree)}
+
+
+def _check(m: Margins, loop: StateSpace, ctrl: StateSpace, C: np.ndarray, report) -> dict[str, Any]:
+    """eigen_check on the design model the report holds."""
+    return eigen_check(m, loop, ctrl, C, (report.A, report.B), 1.0 / report.rate_hz)
 
 
 def margins(cfg: Config, report) -> MarginReport:
