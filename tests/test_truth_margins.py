@@ -26,7 +26,7 @@ def _both(*sets):
     return cfg, r, mg.margins(cfg, r).loop, tr.truth_margins(cfg, r)
 
 
-@pytest.mark.parametrize("sets", [(), ("rig.K=1.1e5", "rig.m2=0.06")])
+@pytest.mark.parametrize("sets", [(), ("rig.K=1.1e5", "rig.m2=0.06"), ("estimator.kind=filtered_derivative",)])
 def test_a_rig_equal_to_the_design_model_has_the_design_margins(sets):
     cfg, r, design_m, t = _both(*sets)
     assert not tr.rig_differs(cfg)
@@ -165,3 +165,17 @@ def test_design_prints_the_rigs_margins_only_when_the_rig_differs():
         assert got[key] == pytest.approx(getattr(want, key), rel=1e-9), key
     assert got["eigen_check"]["agree"] is True and doc["rig_delay_s"] == 0.01
     assert doc["large_signal"]["bound"] == "the valve's rails"
+
+
+@pytest.mark.parametrize("drive", ["first_order", "pneumatic"])
+def test_rig_sensor_scales_are_in_the_loop_and_a_common_one_is_a_loop_gain(drive):
+    # every channel reading 1.25x the truth is L -> 1.25 L: the gain margins divide by 1.25
+    base = ("rig.drive=" + drive,)
+    wrong = (*base, "rig.sensors.slider.scale=0.04", "rig.sensors.angle.scale=0.08",
+             "rig.sensors.pressure_a.scale=2e5", "rig.sensors.pressure_b.scale=2e5")
+    assert tr.rig_differs(load(*wrong)) and tr.sensor_ratios(load(*wrong)) == pytest.approx((1.25,) * 4)
+    _, _, _, ref = _both(*base)
+    _, _, _, t = _both(*wrong)
+    assert t.check["agree"] and "sensors read slider x1.25" in t.model.description
+    assert t.loop.gain_lower == pytest.approx(ref.loop.gain_lower / 1.25, rel=1e-6)
+    assert t.loop.gain_upper == pytest.approx(ref.loop.gain_upper / 1.25, rel=1e-6)

@@ -12,6 +12,7 @@ controller is the one that runs (gain K, the Kalman filter or filtered derivativ
   :class:`~pendctl.model.pneumatic.PneumaticPlant` at rest at the null (slider at
   controller.slider_reference, friction off), its spool (order ``rig.pneumatic.spool_order``)
   among its states;
+- the rig's sensor scales (rig.sensors.*.scale against sensors.*.scale) in the measurement;
 - ``rig.delay_s`` a pure delay at the plant input, any fraction of a period: the ZOH with a
   fractional input delay, the commands on their way as states (as
   :func:`pendctl.design.margins.delayed_closed_loop`).
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from pendctl.config import Config
+from pendctl.config import CHANNELS, Config
 from pendctl.design import margins as mg
 from pendctl.design.lqr import discretise
 from pendctl.model import PlantParams, PneumaticParams, PneumaticPlant, linearise
@@ -54,11 +55,21 @@ class TruthModel:
     plant: PneumaticPlant | None = None  # the pneumatic drive, for its edges (large_signal)
 
 
+def sensor_ratios(cfg: Config) -> tuple[float, ...]:
+    """Per channel (CHANNELS' order), what the controller reads per unit of the truth: its scale
+    over the rig's (volts = value / rig scale + offset, read back as controller scale x volts)."""
+    return tuple(getattr(cfg.sensors, name).scale / cfg.rig.sensors.truth(name, cfg.sensors)[0]
+                 for name in CHANNELS)
+
+
 def rig_differs(cfg: Config) -> bool:
-    """Whether the rig's linearisation differs from the design model's (friction, stroke, stop and
-    sensors have no linear part; rig.supply_pressure and rig.pneumatic only matter when pneumatic)."""
+    """Whether the rig's linearisation differs from the design model's (friction, stroke, the stop
+    and the sensors' offsets and noise have no linear part; rig.supply_pressure and rig.pneumatic
+    only matter when pneumatic)."""
     rig = cfg.rig
     if rig.drive != "first_order" or rig.delay_s > 0.0 or rig.spool_cutoff_hz is not None:
+        return True
+    if any(r != 1.0 for r in sensor_ratios(cfg)):
         return True
     return any(getattr(rig, k) is not None and getattr(rig, k) != getattr(cfg.plant, k) for k in LINEAR_KEYS)
 
@@ -77,6 +88,10 @@ def truth_model(cfg: Config) -> TruthModel:
     params = PlantParams.from_rig(cfg)
     params = replace(params, friction=replace(params.friction, enabled=False), angle_stop=math.inf)
     delay = f", {rig.delay_s * 1e3:g} ms I/O delay" if rig.delay_s > 0.0 else ", no I/O delay"
+    ratios = sensor_ratios(cfg)
+    wrong = [f"{name} x{r:.4g}" for name, r in zip(CHANNELS, ratios, strict=True) if r != 1.0]
+    if wrong:
+        delay += f", sensors read {', '.join(wrong)}"
     own = [k for k in LINEAR_KEYS if getattr(rig, k) is not None and getattr(rig, k) != getattr(cfg.plant, k)]
     keys = f" with rig.{{{', '.join(own)}}}" if own else ""
     if rig.drive == "pneumatic":
@@ -89,11 +104,18 @@ def truth_model(cfg: Config) -> TruthModel:
             A, B, C = A[np.ix_(keep, keep)], B[keep], C[:, keep]
             states = tuple(states[i] for i in keep)
         spool = f"spool {pn.spool_cutoff_hz:g} Hz {'second' if pn.spool_order == 2 else 'first'} order"
+        C = C.copy()  # y = [q1, q2, pA - pB] as the controller reads them
+        C[0] *= ratios[0]
+        C[1] *= ratios[1]
+        C[2, states.index("pA")] *= ratios[2]
+        C[2, states.index("pB")] *= ratios[3]
         text = (f"pneumatic drive{keys} at {rig.supply_pressure / 1e5:g} bar, linearised at the null "
                 f"(slider at {cfg.controller.slider_reference:g} m, friction off), {spool}{delay}")
         return TruthModel(A, B, C, rig.delay_s, states, text, plant)
     A, B, C = linearise(params)
     states = ("q1", "q1'", "q2", "q2'", "dp")
+    # as the controller reads them: pA, pB = mean +- dp/2, so dp reads (ra + rb)/2 dp (+ a constant)
+    C = np.diag([ratios[0], ratios[1], 0.5 * (ratios[2] + ratios[3])]) @ C
     spool = "ideal spool"
     if rig.spool_cutoff_hz is not None:  # a first-order lag ahead of (1): s' = wc (u - s), (1) fed s
         wc = 2.0 * math.pi * rig.spool_cutoff_hz
