@@ -37,8 +37,9 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.sim.rig import build_plant  # noqa: E402
 from pendctl.config import load_config  # noqa: E402
-from pendctl.design import design, discretise  # noqa: E402
+from pendctl.design import design  # noqa: E402
 from pendctl.design import margins as mg  # noqa: E402
+from pendctl.design.truth import delayed_plant  # noqa: E402
 from pendctl.model import PlantParams, linearise  # noqa: E402
 from pendctl.model.linear import linearise_pneumatic  # noqa: E402
 from pendctl.model.pneumatic import null_equilibrium  # noqa: E402
@@ -64,24 +65,9 @@ def truth(common: list[str], sets: list[str]):
 
 def truth_loop(A, B, C, ctrl: mg.StateSpace, delay_s: float) -> mg.StateSpace:
     """The controller on the continuous truth (A, B, C), ZOH-sampled, the command reaching it
-    delay_s later (whole periods: the commands on their way are states), broken at its input."""
-    T = ctrl.period
-    d = round(delay_s / T)
-    if abs(d * T - delay_s) > 1e-9:
-        raise ValueError(f"delay_s: got {delay_s}, expected whole periods of {T} s")
-    Ad, Bd = discretise(A, B, T)
-    n = Ad.shape[0]
-    Az, Bz = np.zeros((n + d, n + d)), np.zeros((n + d, 1))
-    Az[:n, :n] = Ad
-    if d == 0:
-        Bz[:n] = Bd
-    else:  # x+ = Ad x + Bd v[k-d]; the line v[k-1] .. v[k-d]
-        Az[:n, n + d - 1:] = Bd
-        Bz[n, 0] = 1.0
-        for j in range(1, d):
-            Az[n + j, n + j - 1] = 1.0
-    Cz = np.hstack([C, np.zeros((C.shape[0], d))])
-    return mg.series(ctrl, mg.StateSpace(Az, Bz, Cz, np.zeros((C.shape[0], 1)), T))
+    delay_s later (any fraction of a period: pendctl.design.truth.delayed_plant, what `pendctl
+    design` prints for the rig), broken at its input."""
+    return mg.series(ctrl, delayed_plant(A, B, C, ctrl.period, delay_s))
 
 
 def response(A, B, C, f_hz: np.ndarray) -> np.ndarray:

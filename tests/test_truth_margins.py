@@ -26,7 +26,8 @@ def _both(*sets):
     return cfg, r, mg.margins(cfg, r).loop, tr.truth_margins(cfg, r)
 
 
-@pytest.mark.parametrize("sets", [(), ("rig.K=1.1e5", "rig.m2=0.06"), ("estimator.kind=filtered_derivative",)])
+@pytest.mark.parametrize("sets", [(), ("rig.K=1.1e5", "rig.m2=0.06"),
+                                  ("estimator.kind=filtered_derivative",)])
 def test_a_rig_equal_to_the_design_model_has_the_design_margins(sets):
     cfg, r, design_m, t = _both(*sets)
     assert not tr.rig_differs(cfg)
