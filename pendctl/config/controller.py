@@ -49,6 +49,43 @@ def _matrix_problem(value: Any) -> str:
     return ""
 
 
+class TargetsConfig(Section):
+    """Design to a specification: `pendctl design` tunes state_max (slider, slider rate, angle,
+    angle rate) and input_max to these (pendctl/design/spec.py); null: not a target. The controller
+    runs the weights above until the tuned ones are kept. Margins: the loop as run (Kalman filter
+    in it) at the plant input; calm: the lock-step rig made of the design model (plant:)."""
+
+    # phase margin at least [deg], (0, 90)
+    phase_margin_min_deg: Annotated[float, Field(gt=0.0, lt=90.0)] | None = None
+    # delay margin at least [s], (0, 0.25]: the pendulum's unstable time constant is 135 ms
+    delay_margin_min_s: Annotated[float, between(0.0, 0.25, lo_open=True)] | None = None
+    # peak sensitivity Ms = 1 / min|1 + L| at most, (1, 10]: Ms 2 is a modulus margin of 0.5
+    peak_sensitivity_max: Annotated[float, between(1.0, 10.0, lo_open=True)] | None = None
+    # gain crossover of the loop as run at least / at most [Hz], (0, 1000]; below half rate_hz
+    crossover_min_hz: Annotated[float, between(0.0, 1000.0, lo_open=True)] | None = None
+    crossover_max_hz: Annotated[float, between(0.0, 1000.0, lo_open=True)] | None = None
+    # calm (|angle| < 0.5 deg to the end) at most this long after the flick [s], (0, 10]: the
+    # flick at 2 s of a 12 s run, as `pendctl simulate --duration 12 --flick 2:<flick>`
+    calm_max_s: Annotated[float, between(0.0, 10.0, lo_open=True)] | None = None
+    # the valve command's std in the calm that follows at most [V], (0, 5]: from the same run
+    valve_std_max_v: Annotated[float, between(0.0, 5.0, lo_open=True)] | None = None
+    flick: Annotated[float, between(0.0, 5.0, lo_open=True)] = 0.5  # the calm time's flick [rad/s], (0, 5]
+    # designs the search may try, [1, 1000]; each one simulation (~0.4 s) when calm_max_s is set
+    evaluations: Annotated[int, Field(ge=1, le=1000)] = 80
+
+    @model_validator(mode="after")
+    def _band(self) -> TargetsConfig:
+        lo, hi = self.crossover_min_hz, self.crossover_max_hz
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError(f"crossover_min_hz: got {lo}, expected at most crossover_max_hz ({hi})")
+        return self
+
+    def any(self) -> bool:
+        return any(getattr(self, k) is not None for k in (
+            "phase_margin_min_deg", "delay_margin_min_s", "peak_sensitivity_max", "crossover_min_hz",
+            "crossover_max_hz", "calm_max_s", "valve_std_max_v"))
+
+
 class LqrConfig(Section):
     """LQR weights. Default: Bryson's rule from acceptable maxima, Q_ii = 1/max_i^2."""
 
@@ -58,6 +95,7 @@ class LqrConfig(Section):
     input_max: Annotated[float, between(0.0, 10.0, lo_open=True)] = 1.1
     Q: list[float] | list[list[float]] | None = None  # explicit Q (5 diagonal or 5x5); wins
     R: Annotated[float, between(1.0 / WEIGHT_MAX, WEIGHT_MAX)] | None = None  # explicit R [1/V^2]
+    targets: TargetsConfig | None = None  # closed-loop targets `pendctl design` tunes the weights to
 
     @field_validator("Q", mode="before")
     @classmethod
@@ -75,6 +113,9 @@ class LqrConfig(Section):
             raise ValueError(
                 f"state_max: got {len(self.state_max)} values, expected 5 (one per state)"
             )
+        if self.targets is not None and (self.Q is not None or self.R is not None):
+            raise ValueError("targets: got targets with an explicit Q or R, expected state_max and "
+                             "input_max (the weights the targets tune)")
         return self
 
     def q_matrix(self) -> np.ndarray:
@@ -231,6 +272,21 @@ class ControllerConfig(Section):
                 f"gain: got {len(self.gain)} values, expected 5 "
                 f"({', '.join(GAIN_UNITS)})"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _targets_fit(self) -> ControllerConfig:
+        t = self.lqr.targets
+        if t is None:
+            return self
+        for key in ("crossover_min_hz", "crossover_max_hz"):
+            hz = getattr(t, key)
+            if hz is not None and hz >= 0.5 * self.rate_hz:
+                raise ValueError(f"lqr.targets.{key}: got {hz}, expected below half rate_hz "
+                                 f"({0.5 * self.rate_hz:g} Hz): no crossover lies past Nyquist")
+        if self.kind != "lqr" or self.gain is not None:
+            raise ValueError("lqr.targets: got targets, expected kind lqr and gain null (the targets "
+                             "tune the LQR weights)")
         return self
 
     @model_validator(mode="after")
