@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--write", metavar="YAML", help="write the fitted values as a config fragment "
                    "(include: it; never the --config file)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--keep-weights", action="store_true", help="no redesign: the config's LQR and Kalman "
+                   "weights with the fitted plant (by default they are retuned to keep the config's closed "
+                   "loop: margins, crossover, calm time; pendctl/design/spec.py)")
     p.set_defaults(func=cmd_identify)
 
 
@@ -174,9 +177,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     except UserError as exc:
         raise UserError(f"pendctl identify: the fitted values do not make a valid config with "
                         f"{lc.path}: {exc.lines[0]}") from None
+    rd = None if args.keep_weights else _redesign(lc, new_lc)
+    if rd is not None:
+        new_lc = load_config(lc.path, [*lc.overrides, *result.sets(), *rd.sets()])
     now, new = design_summary(lc), design_summary(new_lc)
     if args.write:
-        write_fragment(args.write, fragment_text(result, lc.path, [Path(p).name for p in args.csv]), lc.path)
+        write_fragment(args.write, fragment_text(result, lc.path, [Path(p).name for p in args.csv],
+                                                 () if rd is None else _redesign_keys(rd)), lc.path)
     if args.plot:
         from pendctl.ident.plot import plot_fits
 
@@ -184,9 +191,14 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({**result.to_json(), "design": {"current": _design_json(now),
                                                            "identified": _design_json(new)},
+                          "redesign": None if rd is None else {
+                              "sets": rd.sets(), "pressure_noise": rd.pressure_noise,
+                              "reference": rd.reference.to_json(), **rd.tuned.to_json()},
                           "written": args.write}))
         return 0
     for line in report_lines(result, lc, now, new):
+        print(line)
+    for line in _redesign_lines(lc, rd):
         print(line)
     if args.write:
         rel = os.path.relpath(os.path.abspath(args.write), lc.path.parent)
@@ -195,6 +207,65 @@ def cmd_identify(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"wrote {args.plot}")
     return 0
+
+
+def _redesign(lc: Any, new_lc: Any) -> Any:
+    """The identified plant's design keeping the config's closed loop (pendctl/design/spec.py),
+    for a config whose gain is designed from state_max/input_max (else None: nothing to retune)."""
+    ctl = lc.config.controller
+    if ctl.kind != "lqr" or ctl.gain is not None or ctl.lqr.Q is not None or ctl.lqr.R is not None:
+        return None
+    from pendctl.design.spec import redesign
+
+    rd = redesign(lc.config, new_lc.config)
+    try:
+        load_config(lc.path, [*lc.overrides, *rd.sets()])
+    except UserError as exc:
+        raise UserError(f"pendctl identify: the redesign's weights do not make a valid config with "
+                        f"{lc.path}: {exc.lines[0]} (--keep-weights skips the redesign)") from None
+    return rd
+
+
+def _redesign_keys(rd: Any) -> tuple[tuple[str, str, str], ...]:
+    t = rd.tuned
+    why = "every target met" if t.met else "NOT met: " + ", ".join(c.key for c in t.unmet)
+    out = []
+    if rd.pressure_noise is not None:
+        out.append(("estimator.kalman.pressure_noise", f"{rd.pressure_noise:.6g}",
+                    "[Pa] scaled with plant.tau: it enters dp through the lag (redesign)"))
+    out.append(("controller.lqr.state_max", "[" + ", ".join(f"{s:.6g}" for s in t.state_max) + "]",
+                f"[m, m/s, rad, rad/s, Pa] redesign: tuned to the config's closed loop, {why}"))
+    out.append(("controller.lqr.input_max", f"{t.input_max:.6g}", "[V] from the null (redesign)"))
+    return tuple(out)
+
+
+def _redesign_lines(lc: Any, rd: Any) -> list[str]:
+    if rd is None:
+        return []
+    from pendctl.design.spec import FLICK_AT_S
+
+    t, ref = rd.tuned, rd.reference
+    k = lc.config.estimator.kalman
+    out = [f"redesign (pendctl/design/spec.py): the identified plant keeps {lc.path.name}'s closed loop, not "
+           "its weights (--keep-weights: the weights as they are):"]
+    if rd.pressure_noise is not None:
+        out.append(f"  estimator.kalman.pressure_noise {k.pressure_noise:g} -> {rd.pressure_noise:g} Pa "
+                   "(x the identified tau over the config's: it enters through the lag)")
+    lqr = lc.config.controller.lqr
+    out.append("  controller.lqr.state_max [" + ", ".join(f"{s:g}" for s in lqr.state_max)
+               + "] -> [" + ", ".join(f"{s:.4g}" for s in t.state_max) + f"], input_max "
+               f"{lqr.input_max:g} -> {t.input_max:.4g} V ({t.evaluations} designs tried)")
+    if ref.stable:
+        calm = "never" if ref.calm_s is None else f"{ref.calm_s:.3g} s"
+        out.append(f"  the config's own design on its own model: phase {_num(ref.phase_deg, 'deg')}, delay "
+                   f"{_num(None if ref.delay_s is None else ref.delay_s * 1e3, 'ms')}, Ms {_num(ref.ms)}, "
+                   f"crossover {_num(ref.crossover_hz, 'Hz')}, calm {calm} after a 0.5 rad/s flick at "
+                   f"{FLICK_AT_S:g} s, valve std {_num(ref.valve_std_v, 'V')}")
+    for c in t.checks:
+        out.append(f"  {'met    ' if c.met else 'NOT MET'} {c.line()}")
+    for c in t.unmet:
+        out.append(f"  {t.unmet_line(c)}: compare the designs on the rig before you keep one")
+    return out
 
 
 def _num(v: float | None, unit: str = "") -> str:

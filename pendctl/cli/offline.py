@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="PNG",
                    help="Bode and Nyquist plots of the loop with the margins marked (needs matplotlib)")
+    p.add_argument("--write", metavar="YAML", help="with controller.lqr.targets: write the tuned weights as "
+                   "a config fragment (include: it)")
     p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("simulate", help="offline closed-loop simulation (simulated time)")
@@ -111,6 +113,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     r = _design_or_error(lc)
     if args.plot:
         _writable(args.plot, "--plot")
+    tuned = _tuned(lc, args)
     m = margins(lc.config, r)
     stuck = stuck_phase(lc.config, r)
     if args.plot:
@@ -119,8 +122,9 @@ def cmd_design(args: argparse.Namespace) -> int:
         plot_margins(m, args.plot, title=f"pendctl design: {lc.path.name}")
     if args.json:
         print(json.dumps({**r.to_json(), "margins": m.to_json(),
-                          "stick_slip": None if stuck is None or not r.stable else stuck.to_json()}))
-        return 0
+                          "stick_slip": None if stuck is None or not r.stable else stuck.to_json(),
+                          **({} if tuned is None else {"targets": tuned.to_json()})}))
+        return 0 if tuned is None or tuned.met else 1
     c = r.controllable
     print(f"open-loop poles [rad/s]: {_fmt_poles(r.poles_open)}")
     print(f"controllable: {'yes' if c['controllable'] else 'NO'} (rank {c['rank']}/5, condition "
@@ -140,7 +144,33 @@ def cmd_design(args: argparse.Namespace) -> int:
         print(f"wrote {args.plot}")
     if not r.stable:
         print("WARNING: the closed loop is unstable with this gain", file=sys.stderr)
-    return 0
+    if tuned is None:
+        return 0
+    from pendctl.design.spec import report_lines
+
+    for line in report_lines(tuned, args.write):
+        print(line)
+    for c in tuned.unmet:
+        print(f"pendctl design: {tuned.unmet_line(c)}", file=sys.stderr)
+    return 0 if tuned.met else 1
+
+
+def _tuned(lc, args):
+    """controller.lqr.targets: the weights tuned to them (pendctl/design/spec.py), else None."""
+    targets = lc.config.controller.lqr.targets
+    if targets is None or not targets.any():
+        if args.write:
+            raise UserError("pendctl design: --write: the config declares no controller.lqr.targets; "
+                            "there are no tuned weights to write")
+        return None
+    from pendctl.design.spec import tune, write_fragment
+
+    if args.write:
+        _writable(args.write, "--write")
+    tuned = tune(lc.config)
+    if args.write:
+        write_fragment(args.write, tuned, lc.path)
+    return tuned
 
 
 # the largest predicted cycle tests/test_stick_slip.py checked (2.06 deg, the filtered derivative

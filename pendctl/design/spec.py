@@ -191,6 +191,7 @@ class Tuned:
     evaluations: int
     start: Figures  # the given weights' figures
     start_checks: list[Check] = field(default_factory=list)
+    flick: float = 0.5  # the calm time's flick [rad/s]
 
     @property
     def met(self) -> bool:
@@ -301,7 +302,8 @@ def tune(cfg: Config, targets: Any = None, *, evaluations: int | None = None) ->
     if want_calm and not fig.simulated and fig.stable:
         fig = figures(with_weights(cfg, best["s"], best["u"]), calm=True, flick=targets.flick)
     return Tuned(state_max=best["s"], input_max=best["u"], figures=fig, checks=checks(targets, fig),
-                 evaluations=len(cache), start=start, start_checks=checks(targets, start))
+                 evaluations=len(cache), start=start, start_checks=checks(targets, start),
+                 flick=targets.flick)
 
 
 class _Met(Exception):
@@ -381,3 +383,64 @@ def redesign(before: Config, after: Config) -> Redesign:
             est = after.estimator.model_copy(update={"kalman": kal})
             after = after.model_copy(update={"estimator": est})
     return Redesign(targets=targets, reference=ref, pressure_noise=noise, tuned=tune(after, targets))
+
+
+# ---------------------------------------------------------------------- what design prints
+WRITE_MARK = "# pendctl design: tuned weights"
+
+
+def report_lines(t: Tuned, write: str | None = None) -> list[str]:
+    """`pendctl design`'s lines for a tuned design: the weights, each target, how to keep them."""
+    state = ", ".join(_fmt(s) for s in t.state_max)
+    out = [f"design to targets (controller.lqr.targets, {t.evaluations} designs tried): "
+           f"{'every target met' if t.met else f'{len(t.unmet)} of {len(t.checks)} targets NOT met'}",
+           f"  tuned weights: state_max [{state}] [m, m/s, rad, rad/s, Pa], input_max {_fmt(t.input_max)} V"]
+    for c, c0 in zip(t.checks, t.start_checks, strict=True):
+        out.append(f"  {'met    ' if c.met else 'NOT MET'} {c.line()} "
+                   f"(the given weights: {c0.fmt(c0.value)})")
+    if t.figures.simulated:
+        out.append(f"  calm time and valve std: a {t.flick:g} rad/s flick at {FLICK_AT_S:g} s of a "
+                   f"{RUN_S:g} s "
+                   "run on the design model as the rig (plant:, first-order drive, no delay)")
+    if write:
+        out.append(f"  wrote {write}: keep the weights with `include: {write}` in the config, or "
+                   f"--set include={write}")
+    else:
+        out.append("  keep them: add this to the config (or write it with --write FILE and include: it):")
+        out += ["    " + line for line in t.fragment().splitlines()]
+    return out
+
+
+def write_fragment(path: str, t: Tuned, config: Any) -> None:
+    """The tuned weights as an include:-able fragment, atomically; never over the config
+    or over a file that is not such a fragment (its first line :data:`WRITE_MARK`)."""
+    import os
+    from pathlib import Path
+
+    from pendctl.errors import UserError
+    from pendctl.outfile import write_text
+
+    p, where = Path(path), f"pendctl design: --write {path}"
+    if p.exists() and config is not None and os.path.exists(config) and os.path.samefile(p, config):
+        raise UserError(f"{where}: is the config file (--config); expected a fragment of its own")
+    if p.is_dir():
+        raise UserError(f"{where}: is a directory, expected a file name")
+    if not p.parent.is_dir():
+        raise UserError(f"{where}: no such folder {p.parent}")
+    if p.exists():
+        try:
+            with open(p, encoding="utf-8", errors="replace") as f:
+                first = f.readline(200)
+        except OSError as exc:
+            raise UserError(f"{where}: cannot read it ({exc.strerror}) to check it is a fragment") from None
+        if not first.startswith(WRITE_MARK):
+            raise UserError(f"{where}: exists and is not a fragment pendctl design wrote (its first line is "
+                            f"not {WRITE_MARK!r}); choose another name, the file is left alone")
+    met = "every target met" if t.met else "NOT met: " + ", ".join(c.key for c in t.unmet)
+    text = (f"{WRITE_MARK} (controller.lqr.targets: {met})\n"
+            "# use: `include: <this file>` in the config (its keys win), or --set include=<this file>\n"
+            + "".join(f"# {c.line()}\n" for c in t.checks) + t.fragment())
+    try:
+        write_text(p, text)
+    except OSError as exc:
+        raise UserError(f"{where}: cannot write ({exc.strerror})") from None

@@ -24,7 +24,9 @@ from pendctl.outfile import write_text
 MARK = "# pendctl identify: fitted values"
 
 
-def fragment_text(result: Identified, config: Path, sources: list[str]) -> str:
+def fragment_text(result: Identified, config: Path, sources: list[str],
+                  extra: tuple[tuple[str, str, str], ...] = ()) -> str:
+    """``extra``: more (key, YAML value, comment) lines, e.g. the redesign's weights."""
     lines = [
         f"{MARK} ({time.strftime('%Y-%m-%d %H:%M:%S')})",
         f"# from {', '.join(sources)}, identified against {config}",
@@ -40,6 +42,12 @@ def fragment_text(result: Identified, config: Path, sources: list[str]) -> str:
         vaf = "" if e.vaf is None else f", VAF {100 * e.vaf:.1f} %"
         node[parts[-1]] = (f"{fmt(e.value)}", f"[{e.unit}] {fmt(e.low)} .. {fmt(e.high)} ({e.method}), "
                                               f"{e.experiment}: {e.source}{vaf}")
+    for key, value, comment in extra:
+        node = tree
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = (value, comment)
 
     def emit(node: dict, depth: int) -> None:
         for k, v in node.items():
