@@ -164,6 +164,27 @@ controller:
     input_max: 1.1     # [V] from the null
     Q: null            # explicit Q (5 diagonal values or 5x5); overrides state_max
     R: null            # explicit R [1/V^2]; overrides input_max
+    # Design to a specification: `pendctl design` tunes state_max (slider, slider rate, angle,
+    # angle rate; dp's stays) and input_max to these targets with scipy's Nelder-Mead from the
+    # weights above (pendctl/design/spec.py), prints the tuned weights, each target met or not
+    # (one line for a target it cannot meet, with the best value reached) and the fragment to
+    # keep them (`--write FILE`). The controller runs the weights above until you keep them.
+    # null (the default): no targets, nothing tuned. Needs kind lqr, gain, Q and R null. E.g.
+    #   targets: {phase_margin_min_deg: 50, delay_margin_min_s: 0.02, calm_max_s: 1.2}
+    # Every key null: not a target. Margins of the loop as run (Kalman filter in it) at the valve:
+    #   phase_margin_min_deg  [deg] phase margin at least, (0, 90)
+    #   delay_margin_min_s    [s] delay margin at least, (0, 0.25]
+    #   peak_sensitivity_max  Ms = 1/min|1+L| at most, (1, 10] (Ms 2: modulus margin 0.5)
+    #   crossover_min_hz      [Hz] gain crossover at least, (0, 1000], below rate_hz/2
+    #   crossover_max_hz      [Hz] gain crossover at most, (0, 1000], below rate_hz/2, >= min
+    # Simulated: 12 s on the lock-step rig made of the design model (plant: as the rig,
+    # first-order drive, no delay), the flick at 2 s (as `simulate --duration 12 --flick 2:0.5`):
+    #   calm_max_s            [s] |angle| below 0.5 deg to the end at most this long after it, (0, 10]
+    #   valve_std_max_v       [V] the valve command's std in the calm after it at most, (0, 5]
+    #   flick                 [rad/s] the flick, (0, 5]; default 0.5
+    #   evaluations           designs the search may try, [1, 1000]; default 80 (one simulation
+    #                         each, ~0.4 s, when a simulated target is set)
+    targets: null      # closed-loop targets (above); null = none, the weights as given
   pd:
     kp: 60.0           # [V/rad]
     kd: 6.0            # [V/(rad/s)]
