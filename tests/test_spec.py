@@ -158,3 +158,29 @@ def test_the_identified_redesign_of_the_bring_up_example_meets_the_10_percent_ru
         assert ref, (key, runs)
         assert new[key] <= (1.0 + RULE) * min(ref), (key, new[key], min(ref))
     assert rd.tuned.met, [c.line() for c in rd.tuned.unmet]
+
+
+@pytest.mark.slow
+def test_identify_writes_the_redesign_and_keep_weights_writes_the_plant_only(tmp_path, capsys):
+    csvs = [str(record(tmp_path, n)) for n in ("steps", "friction", "swing")]  # the nominal rig
+    frag = tmp_path / "identified.yaml"
+    code, out, _ = cli(capsys, "identify", *csvs, "--config", str(CONFIG), "--write", str(frag))
+    assert code == 0 and "redesign (pendctl/design/spec.py)" in out and "calm_max_s <=" in out, out
+    text = frag.read_text()
+    for key in ("state_max:", "input_max:", "pressure_noise:"):
+        assert key in text, key
+    kept = load_config(CONFIG, [f"include={frag}"]).config
+    base = load_config(CONFIG).config
+    assert kept.plant != base.plant
+    # what identify printed as the identified design is what design runs with the fragment
+    code, js, _ = cli(capsys, "identify", *csvs, "--config", str(CONFIG), "--json")
+    doc = json.loads(js)
+    assert np.allclose(design(kept).K.ravel(), doc["design"]["identified"]["K"], rtol=1e-9)
+    assert doc["redesign"]["sets"] and doc["redesign"]["met"] in (True, False)
+    plain = tmp_path / "plain.yaml"
+    code, out, _ = cli(capsys, "identify", *csvs, "--config", str(CONFIG), "--write", str(plain),
+                       "--keep-weights")
+    assert code == 0 and "redesign" not in out
+    only = load_config(CONFIG, [f"include={plain}"]).config
+    assert only.controller == base.controller and only.estimator == base.estimator
+    assert only.plant == kept.plant
