@@ -406,7 +406,8 @@ def report_lines(t: Tuned, write: str | None = None) -> list[str]:
         out.append(f"  wrote {write}: keep the weights with `include: {write}` in the config, or "
                    f"--set include={write}")
     else:
-        out.append("  keep them: add this to the config (or write it with --write FILE and include: it):")
+        near = "" if t.met else " (the nearest it reached: check it before you keep it)"
+        out.append(f"  keep them{near}: add this to the config (or write it with --write FILE, include: it):")
         out += ["    " + line for line in t.fragment().splitlines()]
     return out
 
