@@ -66,7 +66,7 @@ def truth_sets(rig: list[str]) -> list[str]:
     cfg = load_config(CONFIG, rig).config
     pn = PneumaticParams(supply_pressure=cfg.rig.supply_pressure, **cfg.rig.pneumatic.given())
     fit = small_signal_fit(PlantParams.from_rig(cfg), pn)
-    return [f"plant.tau={fit.tau:.6g}", f"plant.K={fit.K:.6g}"]
+    return [f"plant.tau={fit.tau!r}", f"plant.K={fit.K!r}"]
 
 
 def designs(paths: list[str], rig: list[str]) -> dict[str, list[str]]:

@@ -250,6 +250,8 @@ def tune(cfg: Config, targets: Any = None, *, evaluations: int | None = None) ->
     best: dict[str, Any] = {"cost": math.inf}
 
     def weights(x: np.ndarray) -> tuple[list[float], float]:
+        if not np.any(x):  # the given weights, exactly as given
+            return [float(v) for v in s0], u0
         x = np.clip(x, -SPAN_DECADES, SPAN_DECADES)
         s = s0.copy()
         s[list(TUNED)] = s0[list(TUNED)] * 10.0 ** x[:len(TUNED)]
@@ -405,6 +407,8 @@ def report_lines(t: Tuned, write: str | None = None) -> list[str]:
     if write:
         out.append(f"  wrote {write}: keep the weights with `include: {write}` in the config, or "
                    f"--set include={write}")
+    elif t.met and t.evaluations == 1:
+        out.append("  the config's own weights meet every target: nothing to change")
     else:
         near = "" if t.met else " (the nearest it reached: check it before you keep it)"
         out.append(f"  keep them{near}: add this to the config (or write it with --write FILE, include: it):")
