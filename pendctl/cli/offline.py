@@ -124,6 +124,8 @@ def cmd_design(args: argparse.Namespace) -> int:
         print(json.dumps({**r.to_json(), "margins": m.to_json(),
                           "stick_slip": None if stuck is None or not r.stable else stuck.to_json(),
                           **({} if tuned is None else {"targets": tuned.to_json()})}))
+        for c in [] if tuned is None else tuned.unmet:
+            print(f"pendctl design: {tuned.unmet_line(c)}", file=sys.stderr)
         return 0 if tuned is None or tuned.met else 1
     c = r.controllable
     print(f"open-loop poles [rad/s]: {_fmt_poles(r.poles_open)}")
