@@ -170,3 +170,14 @@ def test_bad_values_are_one_line_naming_the_key(sets, needle):
 def test_a_floor_below_the_output_limit_is_accepted():
     cfg = load_config(CONFIG, ["controller.output_limit=2.0", "controller.governor.floor=1.0"]).config
     assert ControlCycle(cfg).governor._ceiling == 2.0
+
+
+def test_design_names_the_governor_among_the_large_signal_limits():
+    from pendctl.control.safety import RAIL_BAND
+    from pendctl.design.truth import large_signal
+
+    on = large_signal(load_config(CONFIG, ["rig.delay_s=0.01"]).config, None, RAIL_BAND)
+    assert on["governor"] == {"floor_v": 1.0, "threshold_v": 0.4, "highpass_hz": 4.0}
+    off = large_signal(load_config(CONFIG, ["rig.delay_s=0.01", "controller.governor.enabled=false"]).config,
+                       None, RAIL_BAND)
+    assert off["governor"] is None

@@ -303,6 +303,11 @@ def _print_truth(m, t, limits: dict) -> None:
             verdict += (f"; past it the flow gain (up to {region['max_gain_ratio']:.1f}x) exceeds the rig's "
                         f"upper gain margin {up:.3g}: a command that leaves it can chatter")
     print(verdict)
+    g = limits.get("governor")
+    if g is not None:
+        print(f"    controller.governor: while the command's RMS above {g['highpass_hz']:g} Hz passes "
+              f"{g['threshold_v']:g} V, the feedback's bound contracts to +-{g['floor_v']:g} V, and widens "
+              "again when it is quiet (docs/robust-default.md)")
     cw = limits["chatter_watch"]
     print(f"    chatter watch: valve_chatter trips past {cw['max_valve_swings']} rail-to-rail swings (from "
           f"below {cw['low_v']:g} V to above {cw['high_v']:g} V) in {cw['valve_swing_window_s']:g} s")

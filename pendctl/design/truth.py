@@ -246,6 +246,10 @@ def large_signal(cfg: Config, model: TruthModel | None, rail_band: float) -> dic
             bounds.append((min(ends), "the valve's flow-gain region"))
     amp, name = min(bounds, key=lambda b: b[0])
     out["bound_v"], out["bound"] = amp, name
+    gov = cfg.controller.governor
+    # the controller's own adaptive bound: the command is bounded to gov.floor only while it oscillates
+    out["governor"] = ({"floor_v": gov.floor, "threshold_v": gov.threshold, "highpass_hz": gov.highpass_hz}
+                       if gov.enabled else None)
     span = v.max_voltage - v.min_voltage
     out["chatter_watch"] = {"max_valve_swings": lim.max_valve_swings,
                             "valve_swing_window_s": lim.valve_swing_window_s,
