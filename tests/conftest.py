@@ -11,6 +11,10 @@ from pendctl.config import load_config
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "pendulum.yaml"
 LONG_CONFIG = ROOT / "config" / "long-pendulum.yaml"
+# The controller before issue 18 made stick compensation and the chatter governor the shipped
+# default: plain LQR state feedback. Tests that study that loop (its stick-slip cycle, its chatter,
+# the batch engine's mirror of it, an integrator's accuracy under a smooth command) name it.
+PLAIN = ("controller.friction_compensation.kind=none", "controller.governor.enabled=false")
 
 
 @pytest.fixture
