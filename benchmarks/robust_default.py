@@ -78,20 +78,21 @@ def rows(drives: tuple[str, ...] = DRIVES) -> list[Row]:
 WORST = (
     ("first_order", "nominal", (), 1, -1.0),
     ("first_order", "delay 10 ms", ("rig.delay_s=0.01",), 2, -0.5),
-    ("first_order", "delay 0-15 ms", ("rig.delay_s=0.015",), 1, -1.0),
-    ("first_order", "spool at half cut-off", ("rig.spool_cutoff_hz=47.5", "rig.delay_s=0.01"), 2, -1.0),
+    ("first_order", "delay 0-15 ms", ("rig.delay_s=0.015",), 2, 1.0),
+    ("first_order", "spool at half cut-off", ("rig.spool_cutoff_hz=47.5", "rig.delay_s=0.01"), 2, 0.5),
     ("first_order", "m2 +-30 %", ("rig.m2=x1.3",), 1, 0.5),
     ("first_order", "L +-30 %", ("rig.L=x0.7",), 1, 1.0),
     ("first_order", "K +-30 %", ("rig.K=x0.7",), 1, -1.0),
     ("first_order", "Coulomb 0-5 N", ("rig.friction.coulomb=5.0", "rig.friction.static=7.5"), 2, 0.5),
     ("pneumatic", "nominal", (), 2, -1.0),
-    ("pneumatic", "delay 10 ms", ("rig.delay_s=0.01",), 2, -0.5),
+    ("pneumatic", "delay 10 ms", ("rig.delay_s=0.01",), 1, -0.5),
+    ("pneumatic", "delay 0-15 ms", ("rig.delay_s=0.008",), 2, 1.0),
     ("pneumatic", "delay 0-15 ms", ("rig.delay_s=0.015",), 1, 1.0),
     ("pneumatic", "supply 4-7 bar", ("rig.supply_pressure=400000.0",), 1, 1.0),
     ("pneumatic", "spool at half cut-off", ("rig.spool_cutoff_hz=47.5", "rig.delay_s=0.01"), 1, 0.5),
     ("pneumatic", "m2 +-30 %", ("rig.m2=x1.3",), 2, 1.0),
     ("pneumatic", "L +-30 %", ("rig.L=x1.3",), 1, 1.0),
-    ("pneumatic", "Coulomb 0-5 N", ("rig.friction.coulomb=5.0", "rig.friction.static=7.5"), 2, -1.0),
+    ("pneumatic", "Coulomb 0-5 N", ("rig.friction.coulomb=5.0", "rig.friction.static=7.5"), 2, 1.0),
 )
 
 

@@ -129,7 +129,8 @@ def test_the_bound_clips_the_feedback_and_is_cleared_on_trip_arm_and_reset():
     x = [0.0, 0.0, 0.1, 0.0, 0.0]  # 0.1 rad: the feedback wants ~8 V
     c.friction.reset()
     assert abs(c._command(x)) <= 0.5 + cfg.controller.friction_compensation.limit_share * 10.0
-    assert c.status()["governor_bound_v"] == 0.5
+    # the command it clipped was quiet: the bound widens one step of recover_rate
+    assert c.status()["governor_bound_v"] == pytest.approx(0.5 + cfg.controller.governor.recover_rate * c.period)
     c.trip("angle", {})
     assert c.governor.bound == math.inf and c.status()["governor_bound_v"] is None
     c.governor.bound = 0.5
@@ -154,7 +155,6 @@ def test_the_bound_clips_the_feedback_and_is_cleared_on_trip_arm_and_reset():
     (["controller.governor.recover_rate=.inf"], "controller.governor.recover_rate"),
     (["controller.governor.enabled=yes please"], "controller.governor.enabled"),
     (["controller.governor.window=1"], "controller.governor.window"),
-    (["controller.output_limit=1.0", "controller.governor.floor=1.0"], "controller.governor.floor"),
 ])
 def test_bad_values_are_one_line_naming_the_key(sets, needle):
     args = [sys.executable, "-m", "pendctl.cli.main", "check-config", "--config", str(CONFIG)]
@@ -167,9 +167,14 @@ def test_bad_values_are_one_line_naming_the_key(sets, needle):
     assert "Traceback" not in p.stderr
 
 
-def test_a_floor_below_the_output_limit_is_accepted():
-    cfg = load_config(CONFIG, ["controller.output_limit=2.0", "controller.governor.floor=1.0"]).config
+def test_the_bound_contracts_from_the_output_limit_and_never_below_it():
+    """A floor at or above controller.output_limit is no error (a user who tightens the fixed bound
+    need not touch the governor): the governor then contracts to the output_limit, where it already is."""
+    cfg = load_config(CONFIG, ["controller.output_limit=2.0"]).config
     assert ControlCycle(cfg).governor._ceiling == 2.0
+    g = ControlCycle(load_config(CONFIG, ["controller.output_limit=0.5"]).config).governor
+    run(g, 2.0, 12.0, 2.0)
+    assert g.bound == 0.5
 
 
 def test_design_names_the_governor_among_the_large_signal_limits():

@@ -340,9 +340,6 @@ class ControllerConfig(Section):
             if gov.enabled and hz >= 0.5 * self.rate_hz:
                 raise ValueError(f"governor.{name}: got {hz}, expected below half rate_hz "
                                  f"({0.5 * self.rate_hz:g} Hz): a filter sampled once a period")
-        if gov.enabled and self.output_limit is not None and gov.floor >= self.output_limit:
-            raise ValueError(f"governor.floor: got {gov.floor}, expected below output_limit "
-                             f"({self.output_limit:g} V): the bound could never contract")
         k = fc.knocker
         if fc.kind == "knocker" and not period * (1 - 1e-9) <= k.width_s < k.interval_s:
             raise ValueError(f"friction_compensation.knocker.width_s: got {k.width_s}, expected at least "

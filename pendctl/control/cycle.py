@@ -163,8 +163,6 @@ class ControlCycle:
                                                    "window_s": self.swings.window, "valve_v": v})
             self.u = v - self.valve.null
             self.valve_v = v
-            if exp is None:
-                self.governor.observe(self.u)
             return v
         if not self.bring_up and self.window.update(s.q1, s.q2):  # IDLE: arm once held in the window
             self.state = RUNNING
@@ -176,15 +174,16 @@ class ControlCycle:
             self.swings.command(v, t)
             self.u = v - self.valve.null
             self.valve_v = v
-            self.governor.observe(self.u)
             return v
         return self._hold_null()
 
     def _command(self, x: list[float]) -> float:
         """RUNNING only: the state feedback plus the friction compensator's bounded share [V]."""
         u = self.feedback.update(x)
-        b = self.governor.bound
+        gov = self.governor
+        b = gov.bound
         u = b if u > b else (-b if u < -b else u)
+        gov.observe(u)  # the feedback's own command: the compensator's pulses are not chatter
         return u + self.friction.update(x, u)
 
     def _hold_null(self) -> float:
