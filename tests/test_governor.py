@@ -130,7 +130,8 @@ def test_the_bound_clips_the_feedback_and_is_cleared_on_trip_arm_and_reset():
     c.friction.reset()
     assert abs(c._command(x)) <= 0.5 + cfg.controller.friction_compensation.limit_share * 10.0
     # the command it clipped was quiet: the bound widens one step of recover_rate
-    assert c.status()["governor_bound_v"] == pytest.approx(0.5 + cfg.controller.governor.recover_rate * c.period)
+    step = cfg.controller.governor.recover_rate * c.period
+    assert c.status()["governor_bound_v"] == pytest.approx(0.5 + step)
     c.trip("angle", {})
     assert c.governor.bound == math.inf and c.status()["governor_bound_v"] is None
     c.governor.bound = 0.5
