@@ -225,8 +225,10 @@ controller:
     rms_hz: 1.5          # corner of the high-passed command's mean square [Hz]
     threshold: 0.4       # RMS of the high-passed command that contracts the bound [V] (calm: ~0.2 V)
     floor: 1.0           # the narrowest bound [V from the null]: what holds the pendulum with delay
-    contract_rate: 3.0   # while oscillating the bound falls as exp(-contract_rate t) [1/s]
+    contract_rate: 6.0   # while oscillating the bound falls as exp(-contract_rate t) [1/s]
     recover_rate: 0.3    # while quiet it widens at this rate [V/s], to no bound past its ceiling
+    min_reversals: 4     # an oscillation, not a flick's one slam: the high-passed command swings past
+    reversal_window_s: 0.3  # +-threshold this many times within this window [s] before it contracts
 
 limits:
   stroke: 0.2          # trip when the slider is farther than this from the centre [m] (< stroke/2)

@@ -44,14 +44,33 @@ def test_a_fresh_governor_bounds_nothing():
 
 
 def test_a_sustained_limit_cycle_contracts_the_bound_exponentially_down_to_the_floor():
-    g = make(threshold=0.4, floor=1.0, contract_rate=3.0)
+    g = make(threshold=0.4, floor=1.0, contract_rate=3.0, min_reversals=4, reversal_window_s=0.3)
     b = np.array(run(g, 2.0, 12.0, 3.0))  # a 12 Hz, 2 V limit cycle: RMS 1.4 V above the high-pass
     first = int(np.argmax(np.isfinite(b)))
-    assert 0 < first * T < 0.5  # seen within half a second
+    assert 0 < first * T < 0.5  # seen within half a second (4 reversals of a 12 Hz cycle: 0.17 s)
     assert b[first] == pytest.approx(5.0 * math.exp(-3.0 * T))  # from the ceiling, one step down
     k = first + round(0.2 / T)  # 0.2 s later: exp(-3 * 0.2) of the ceiling, while above the floor
     assert b[k] == pytest.approx(5.0 * math.exp(-3.0 * (k - first + 1) * T), rel=1e-9)
     assert b[-1] == 1.0 and min(b) == 1.0  # never below the floor
+
+
+def test_a_step_is_not_an_oscillation():
+    """A flick's first command is a step (a 2 rad/s flick: about -11 V in one period): it passes
+    the high-pass, but it reverses once at most, so the bound stays wide."""
+    g = make()
+    for _ in range(round(2.0 / T)):
+        g.observe(-4.0)
+    assert g.bound == math.inf
+    g2 = make()
+    out = [g2.observe(v) or g2.bound for v in [-5.0] * 40 + [5.0] * 40 + [0.0] * 200]  # slam, slam back
+    assert all(b == math.inf for b in out)
+
+
+def test_reversals_outside_the_window_do_not_count():
+    """Four reversals, but 0.5 s apart (1 Hz square wave of 3 V: balancing, however large)."""
+    g = make(reversal_window_s=0.3, min_reversals=4)
+    seq = ([3.0] * 100 + [-3.0] * 100) * 4
+    assert all((g.observe(v) or g.bound) == math.inf for v in seq)
 
 
 def test_quiet_widens_the_bound_at_recover_rate_then_lets_it_go():
@@ -104,6 +123,16 @@ def test_never_contracted_is_bit_identical_to_the_governor_off():
     off = load_config(CONFIG, ["controller.governor.enabled=false"]).config
     a, b = simulate(on, 5.0, [(2.0, 0.5)]), simulate(off, 5.0, [(2.0, 0.5)])
     assert np.array_equal(a.rows, b.rows)
+
+
+@pytest.mark.parametrize("dw", [2.0, -2.0])
+def test_the_largest_flick_the_nominal_rig_survives_is_the_ungoverned_loop_s(dw):
+    """2 rad/s runs the slider to within a few mm of limits.stroke: the governor must not take
+    the authority its recovery needs (contracting on the flick's step cost 0.1 rad/s)."""
+    on = simulate(load_config(CONFIG).config, 5.0, [(2.0, dw)])
+    off = simulate(load_config(CONFIG, ["controller.governor.enabled=false"]).config, 5.0, [(2.0, dw)])
+    assert off.trip is None
+    assert on.trip is None, on.trip
 
 
 def test_on_the_delayed_pneumatic_rig_it_contracts_and_the_ungoverned_loop_trips():

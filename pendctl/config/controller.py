@@ -270,9 +270,15 @@ class GovernorConfig(Section):
     # the narrowest bound [V from the null], (0, 5]: what the pendulum needs to stay up with delay
     floor: Annotated[float, between(0.0, 5.0, lo_open=True)] = 1.0
     # contraction while oscillating [1/s], (0, 100]: the bound falls as exp(-contract_rate t)
-    contract_rate: Annotated[float, between(0.0, 100.0, lo_open=True)] = 3.0
+    contract_rate: Annotated[float, between(0.0, 100.0, lo_open=True)] = 6.0
     # recovery while quiet [V/s], (0, 100]
     recover_rate: Annotated[float, between(0.0, 100.0, lo_open=True)] = 0.3
+    # an oscillation, not a step: the high-passed command has swung from past -threshold to past
+    # +threshold (or back) at least min_reversals times within reversal_window_s, [1, 50]; a large
+    # flick's slam to a rail and back is 1-2
+    min_reversals: Annotated[int, Field(ge=1, le=50)] = 4
+    # [s], [0.05, 5]: a 6-20 Hz limit cycle reverses every 25-80 ms, a flick's recovery every 150-300 ms
+    reversal_window_s: Annotated[float, between(0.05, 5.0)] = 0.3
 
 
 class ControllerConfig(Section):

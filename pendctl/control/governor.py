@@ -14,8 +14,11 @@ at K -30 % needs about 3 V).
 So the bound adapts, as oscillation-detecting supervisors in process control detune a loop
 (Hagglund, "A control-loop performance monitor", Control Eng. Practice 3(11), 1995): wide while
 the command is smooth (a flick's recovery is a 1-3 Hz excursion), it contracts exponentially
-while the command's content above ``highpass_hz`` has an RMS above ``threshold``, down to
-``floor``, and widens again at ``recover_rate`` once the command is quiet. While it has never
+while the command oscillates (its content above ``highpass_hz`` has an RMS above ``threshold``
+and has swung from past -threshold to past +threshold, or back, ``min_reversals`` times within
+``reversal_window_s``: a large flick's first slam to a rail is a step, not an oscillation, and
+contracting on it cost the loop its largest flicks), down to ``floor``, and widens again at
+``recover_rate`` once the command is quiet. While it has never
 contracted, or has widened back past its ceiling, it is infinite: the loop's output is then
 exactly the ungoverned one's (tests/test_robust_default.py).
 
@@ -33,8 +36,8 @@ from pendctl.config import GovernorConfig
 class ChatterGovernor:
     """The bound [V from the null] the feedback's command is clipped to this cycle."""
 
-    __slots__ = ("_a_hp", "_a_ms", "_ceiling", "_down", "_floor", "_lp", "_ms", "_on", "_thr2", "_up",
-                 "bound")
+    __slots__ = ("_a_hp", "_a_ms", "_ceiling", "_down", "_floor", "_k", "_lp", "_ms", "_on", "_reversals",
+                 "_side", "_thr", "_thr2", "_up", "_window", "bound")
 
     def __init__(self, cfg: GovernorConfig, ceiling: float, period: float):
         """``ceiling``: where contraction starts from, the widest bound that still acts (the
@@ -44,10 +47,16 @@ class ChatterGovernor:
         self._floor = min(cfg.floor, ceiling)
         self._a_hp = math.exp(-2.0 * math.pi * cfg.highpass_hz * period)
         self._a_ms = math.exp(-2.0 * math.pi * cfg.rms_hz * period)
+        self._thr = cfg.threshold
         self._thr2 = cfg.threshold * cfg.threshold
         self._down = math.exp(-cfg.contract_rate * period)
         self._up = cfg.recover_rate * period
+        # an oscillation reverses: the cycles of the last min_reversals swings of the high-passed
+        # command from past -threshold to past +threshold or back; a flick's one slam is not one
+        self._window = max(1, round(cfg.reversal_window_s / period))
+        self._reversals = [-self._window - 1] * cfg.min_reversals
         self._lp = self._ms = 0.0
+        self._side = self._k = 0
         self.bound = math.inf
 
     @property
@@ -57,6 +66,8 @@ class ChatterGovernor:
     def clear(self) -> None:
         """Forget the history: on every arm, trip and reset, as the other watches."""
         self._lp = self._ms = 0.0
+        self._side = self._k = 0
+        self._reversals[:] = [-self._window - 1] * len(self._reversals)
         self.bound = math.inf
 
     def observe(self, u: float) -> None:
@@ -68,8 +79,16 @@ class ChatterGovernor:
         h = u - lp
         b = self._a_ms
         ms = self._ms = b * self._ms + (1.0 - b) * h * h
+        k = self._k = self._k + 1
+        side = 1 if h > self._thr else (-1 if h < -self._thr else 0)
+        if side and side != self._side:
+            if self._side:
+                rev = self._reversals
+                rev.pop(0)
+                rev.append(k)
+            self._side = side
         bound = self.bound
-        if ms > self._thr2:
+        if ms > self._thr2 and k - self._reversals[0] <= self._window:
             bound = self._ceiling if bound > self._ceiling else bound
             bound *= self._down
             self.bound = self._floor if bound < self._floor else bound
