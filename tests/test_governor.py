@@ -185,6 +185,10 @@ def test_the_bound_clips_the_feedback_and_is_cleared_on_trip_arm_and_reset():
     (["controller.governor.recover_rate=.inf"], "controller.governor.recover_rate"),
     (["controller.governor.enabled=yes please"], "controller.governor.enabled"),
     (["controller.governor.window=1"], "controller.governor.window"),
+    (["controller.governor.min_reversals=2.5"], "controller.governor.min_reversals"),
+    (["controller.governor.min_reversals=0"], "controller.governor.min_reversals"),
+    (["controller.governor.reversal_window_s=0.05", "controller.governor.min_reversals=20"],
+     "controller.governor.reversal_window_s"),
 ])
 def test_bad_values_are_one_line_naming_the_key(sets, needle):
     args = [sys.executable, "-m", "pendctl.cli.main", "check-config", "--config", str(CONFIG)]

@@ -346,6 +346,10 @@ class ControllerConfig(Section):
             if gov.enabled and hz >= 0.5 * self.rate_hz:
                 raise ValueError(f"governor.{name}: got {hz}, expected below half rate_hz "
                                  f"({0.5 * self.rate_hz:g} Hz): a filter sampled once a period")
+        if gov.enabled and gov.reversal_window_s * self.rate_hz < gov.min_reversals * (1 - 1e-9):
+            raise ValueError(f"governor.reversal_window_s: got {gov.reversal_window_s}, expected at least "
+                             f"min_reversals ({gov.min_reversals}) periods at rate_hz {self.rate_hz:g}: a "
+                             "command reverses at most once a period, so the governor could never act")
         k = fc.knocker
         if fc.kind == "knocker" and not period * (1 - 1e-9) <= k.width_s < k.interval_s:
             raise ValueError(f"friction_compensation.knocker.width_s: got {k.width_s}, expected at least "
