@@ -29,6 +29,7 @@ from pendctl.simulate import simulate
 from pendctl.study import space
 from pendctl.study.cases import figures
 from pendctl.study.table import read_csv
+from tests.conftest import PLAIN
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "pendulum.yaml"
@@ -176,10 +177,21 @@ def test_every_case_is_the_fixed_controller_through_the_one_path(tmp_path, engin
     assert redesigned["max_angle_deg"] != mine["max_angle_deg"]
 
 
-def grid_sweep(folder: Path, *extra: str) -> list[str]:
-    """30 cases of 2 s: enough alike for the batch engine (MIN_GROUP), some falling."""
-    return ["sweep", "--config", str(CONFIG), "--vary", f"{K}=x0.1:1.3:6", "--vary", "rig.delay_s=0:0.06:5",
-            "--flick", "0.8:0.6", "--duration", "2", "--out", str(folder / "sweep.csv"), *extra]
+def _sets(*overrides: str) -> list[str]:
+    return [arg for o in overrides for arg in ("--set", o)]
+
+
+GRID_FLICK = (0.8, 0.6)
+
+
+def grid_sweep(folder: Path, *extra: str, plain: bool = True) -> list[str]:
+    """30 cases of 2 s: enough alike for the batch engine (MIN_GROUP), some falling. On the plain
+    LQR (conftest.PLAIN) unless ``plain`` is false: the loop the batch engine mirrors; the
+    shipped controller's stick compensator and governor run on the one path."""
+    return ["sweep", "--config", str(CONFIG), *_sets(*(PLAIN if plain else ())),
+            "--vary", f"{K}=x0.1:1.3:6", "--vary", "rig.delay_s=0:0.06:5",
+            "--flick", f"{GRID_FLICK[0]}:{GRID_FLICK[1]}", "--duration", "2",
+            "--out", str(folder / "sweep.csv"), *extra]
 
 
 def _csv_without_engine(path: Path) -> list[list[str]]:
@@ -451,13 +463,17 @@ def test_figures_of_a_fallen_case():
 # ---------------------------------------------------------------------- the batch path
 def _batch_against_one_path(sets: list[str], varies: list[str], samples: int | None = None,
                             duration: float = 3.0, flicks=((1.0, 0.8),)) -> Counter:
-    """Every case of the study through the batch and through simulate(): rows, trips, figures."""
+    """Every case of the study through the batch and through simulate(): rows, trips, figures.
+
+    The controller is the plain LQR (conftest.PLAIN, then ``sets``): what the batch mirrors.
+    The shipped one (stick compensation, chatter governor) would send every case to the one
+    path and compare the one path with itself (test_a_governed_or_stick_controller_runs_...)."""
     from pendctl.study.batch import simulate_batch
     from pendctl.study.cases import case_config
     from pendctl.study.sweep import prepare
 
-    plan = prepare(load_config(CONFIG, sets), varies, samples=samples, seed=5, duration=duration,
-                   flicks=list(flicks))
+    plan = prepare(load_config(CONFIG, [*PLAIN, *sets]), varies, samples=samples, seed=5,
+                   duration=duration, flicks=list(flicks))
     results, why = simulate_batch(plan.study, plan.cases, record_all=True)
     seen: Counter = Counter()
     for case, r, note in zip(plan.cases, results, why, strict=True):
@@ -533,6 +549,51 @@ def test_a_friction_compensator_runs_on_the_one_path_and_says_so(tmp_path, kind)
     s = json.loads(r.stdout)
     assert s["engines"] == {"one": 2}
     assert f"friction_compensation.kind {kind}" in next(iter(s["one_path_because"]))
+
+
+STICK_WHY = "controller.friction_compensation.kind stick: the batch path mirrors plain state feedback only"
+GOVERNOR_WHY = "controller.governor.enabled: the batch path mirrors an ungoverned bound only"
+
+
+@pytest.mark.parametrize(("sets", "because"), [
+    ((), STICK_WHY),  # the shipped controller: both; the compensator is named first
+    (("controller.governor.enabled=false",), STICK_WHY),
+    (("controller.friction_compensation.kind=none",), GOVERNOR_WHY),
+])
+def test_a_governed_or_stick_controller_runs_on_the_one_path_with_its_reason(sets, because):
+    """The batch mirrors neither the stick compensator nor the chatter governor: each alone sends
+    every case to the one path (simulate_batch gives None and the reason), as the CLI reports."""
+    from pendctl.study.batch import simulate_batch
+    from pendctl.study.sweep import prepare
+
+    def batch(*overrides: str):
+        plan = prepare(load_config(CONFIG, list(overrides)), ["rig.delay_s=0:0.01:3"], duration=0.5)
+        return simulate_batch(plan.study, plan.cases)
+
+    results, why = batch(*sets)
+    assert results == [None] * 3 and why == [because] * 3
+    results, why = batch(*PLAIN)  # the control: the plain loop is batched
+    assert None not in results and why == [""] * 3
+
+
+def test_a_sweep_of_the_shipped_controller_is_separate_one_path_runs(tmp_path, capsys):
+    """The grid of the batch-equality test above on the shipped config: every case on the one
+    path with the reason in the summary, and every CSV row is simulate() of that case's config
+    with the base config's controller, run here on its own, to the last digit."""
+    from pendctl.study.table import _cell
+
+    assert main(grid_sweep(tmp_path, "--workers", "2", "--json", plain=False)) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["engines"] == {"one": 30} and s["one_path_because"] == {STICK_WHY: 30}, s
+    assert s["fell"] >= 3 and s["held"] >= 3, s  # both kinds of case
+    header, rows = read_csv(str(tmp_path / "sweep.csv"))
+    fixed = ControlCycle(load_config(CONFIG).config)
+    for row in rows:
+        rec = dict(zip(header, row, strict=True))
+        case = load_config(CONFIG, [f"{K}={rec[K]}", f"rig.delay_s={rec['rig.delay_s']}"]).config
+        mine = figures(simulate(case, 2.0, [GRID_FLICK], cycle=copy.deepcopy(fixed)))
+        assert {k: rec[k] for k in mine} == {k: _cell(v) for k, v in mine.items()}, rec["case"]
+        assert rec["engine"] == "one"
 
 
 def test_a_run_calm_only_in_its_last_second_is_measured_as_never_calm():
