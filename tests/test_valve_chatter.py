@@ -1,12 +1,14 @@
 """The valve-chatter trip (limits.max_valve_swings in limits.valve_swing_window_s).
 
 A loop that has lost its margin on the rig it meets slams the valve between its rails while
-the angle still looks held: the shipped controller on the pneumatic drive with 5 ms of I/O
-delay swung 0-10 V forty times a second, and on the first-order drive with 35-50 ms of delay
-five to ten times a second with the pendulum swinging 3-15 deg. Nothing else tripped on
-either. These tests pin the rule's edges, that it trips those two rigs in simulated time
-through the one control path (the batch sweep engine included), and that a healthy recovery
-never comes near it.
+the angle still looks held: the plain LQR (the shipped controller before issue 18,
+conftest.PLAIN) on the pneumatic drive with 5 ms of I/O delay swung 0-10 V forty times a
+second, and on the first-order drive with 35-50 ms of delay five to ten times a second with
+the pendulum swinging 3-15 deg. Nothing else tripped on either. These tests pin the rule's
+edges, that it trips those two rigs under that loop in simulated time through the one control
+path (the batch sweep engine included), that a healthy recovery never comes near it, and what
+the shipped controller (stick compensation and the chatter governor) does on the same rigs:
+it keeps the valve off the rails, and holds the pneumatic one.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from pendctl.control.cycle import ControlCycle
 from pendctl.control.safety import RAIL_BAND, ValveSwingWatch
 from pendctl.errors import ConfigError
 from pendctl.simulate import simulate
+from tests.conftest import PLAIN
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "pendulum.yaml"
@@ -172,7 +175,7 @@ def _run(sets: list[str], duration: float, dw: float = 0.5):
 
 
 def test_the_pneumatic_rig_with_5_ms_of_delay_trips_within_half_a_second_of_the_flick():
-    r = _run(["rig.drive=pneumatic", "rig.delay_s=0.005"], 4.0)
+    r = _run([*PLAIN, "rig.drive=pneumatic", "rig.delay_s=0.005"], 4.0)
     assert r.trip is not None and r.trip["reason"] == "valve_chatter", r.trip
     assert 2.0 < r.trip["t_s"] < 2.5
     assert r.trip["values"]["swings"] == 5 and r.trip["values"]["window_s"] == 1.0
@@ -184,20 +187,25 @@ def test_the_pneumatic_rig_with_5_ms_of_delay_trips_within_half_a_second_of_the_
 
 
 def test_a_slow_saturating_oscillation_trips_too():
-    """35 ms of delay on the first-order drive: 3-4 Hz, the pendulum swinging 3 deg, 10 swings a
-    second; the trip comes before 5 swings, within a second of the flick."""
-    r = _run(["rig.delay_s=0.035"], 4.0)
+    """35 ms of delay on the first-order drive, the plain LQR: 3-4 Hz, the pendulum swinging
+    3 deg, 10 swings a second; the trip comes before 5 swings, within a second of the flick."""
+    r = _run([*PLAIN, "rig.delay_s=0.035"], 4.0)
     assert r.trip is not None and r.trip["reason"] == "valve_chatter", r.trip
     assert 2.0 < r.trip["t_s"] < 3.0
 
 
+@pytest.mark.parametrize("controller", ["shipped", "plain"])
 @pytest.mark.parametrize("drive,fc,dw", [("first_order", 10.0, 1.5),
                                          ("pneumatic", 10.0, -2.5), ("pneumatic", 0.0, 2.5)])
-def test_a_healthy_recovery_from_a_large_flick_never_touches_both_rails(drive, fc, dw):
+def test_a_healthy_recovery_from_a_large_flick_never_touches_both_rails(drive, fc, dw, controller):
     """The largest flicks the shipped loop recovers, with and without 10 N of friction: not one
-    swing, so the limit of 4 has all of its margin."""
-    r = _run([f"rig.drive={drive}", f"rig.friction.coulomb={fc}", f"rig.friction.static={1.5 * fc}"],
-             5.0, dw)
+    swing, so the limit of 4 has all of its margin; and the plain LQR's, which the limit was set
+    on. (With the governor watching the whole command, the stick compensator's pulses at 10 N
+    contracted its bound 1.5 s into the run, before the flick, and the 1.5 rad/s flick then fell
+    onto the angle trip at 2.29 s with the valve inside 2.8-5.9 V, no rail touched: starved, not
+    chattering. It watches the feedback's own command since.)"""
+    r = _run([*(PLAIN if controller == "plain" else ()), f"rig.drive={drive}",
+              f"rig.friction.coulomb={fc}", f"rig.friction.static={1.5 * fc}"], 5.0, dw)
     assert r.trip is None
     assert swings_of(r.column("valve_v")) == 0
 
@@ -245,6 +253,52 @@ def test_every_way_into_and_out_of_running_starts_counting_afresh():
 def test_the_batch_sweep_engine_trips_where_the_one_path_does():
     from tests.test_sweep import _batch_against_one_path
 
-    seen = _batch_against_one_path([], ["rig.delay_s=0.03:0.045:4", "rig.K=x0.9:1.3:2"], duration=3.5,
-                                   flicks=((1.0, 0.5),))
+    """On the plain LQR, as the batch mirrors it (_batch_against_one_path runs conftest.PLAIN)."""
+    seen = _batch_against_one_path([], BATCH_GRID, duration=3.5, flicks=((1.0, 0.5),))
     assert seen["valve_chatter"] >= 3, seen
+
+
+BATCH_GRID = ["rig.delay_s=0.03:0.045:4", "rig.K=x0.9:1.3:2"]
+
+
+@pytest.mark.parametrize("dw", [0.5, -0.5, 1.0])
+def test_the_shipped_controller_holds_the_pneumatic_rig_with_5_ms_of_delay(dw):
+    """The rig the plain loop chatters on within 0.15 s of the flick (above): the shipped
+    controller holds it with the valve off both rails (measured: |angle| <= 2.7 deg, 0.2-0.6
+    deg in the last second, valve std 0.9 V: the governor's 1 V floor)."""
+    r = _run(["rig.drive=pneumatic", "rig.delay_s=0.005"], 6.0, dw)
+    assert r.trip is None, r.trip
+    assert swings_of(r.column("valve_v")) == 0
+    angle = np.abs(r.column("angle_rad"))
+    assert angle.max() < math.radians(4.0)
+    assert angle[r.column("t_s") >= 5.0].max() < math.radians(1.0)
+
+
+def _case_sets(coords: tuple[float, float]) -> list[str]:
+    delay, k = coords
+    return [f"rig.delay_s={delay}", f"rig.K={k * load_config(CONFIG).config.plant.K}"]
+
+
+@pytest.mark.parametrize("sets,flick", [
+    (["rig.delay_s=0.035"], (2.0, 0.5)),
+    (["rig.delay_s=0.035"], (2.0, -0.5)),
+    *[(_case_sets((d, k)), (1.0, 0.5)) for d in np.linspace(0.03, 0.045, 4) for k in (0.9, 1.3)],
+])
+def test_the_shipped_controller_past_its_delay_margin_never_chatters_and_a_fall_ends_at_null(sets, flick):
+    """The first-order rigs the plain loop chatters on (above, and the batch grid): 30-45 ms of
+    delay, past the design's 24 ms delay margin, where no linear controller of this crossover
+    holds for sure. The governor keeps the valve off the rails (at most one swing: a flick's
+    recovery may reach both), so valve_chatter never trips; the pendulum swings 1-3 deg and holds
+    (measured: every grid case, and +0.5 rad/s at 35 ms), or falls onto the angle trip (-0.5
+    rad/s at 35 ms, at 2.84 s), and then the valve sits at the null."""
+    r = simulate(load_config(CONFIG, sets).config, 3.5 if flick[0] == 1.0 else 4.0, [flick])
+    t, v = r.column("t_s"), r.column("valve_v")
+    if r.trip is None:
+        assert swings_of(v) <= 1
+        assert not r.summary()["fell"]
+        return
+    assert r.trip["reason"] in ("angle", "stroke"), r.trip  # a fall, not a chatter
+    after = t >= r.trip["t_s"]
+    assert swings_of(v[~after]) <= 1
+    null = ControlCycle(load_config(CONFIG).config).valve.null
+    assert after.any() and np.all(v[after] == null)
