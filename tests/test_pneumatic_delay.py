@@ -1,5 +1,12 @@
 """The pneumatic drive with I/O delay: the chatter, and controller.output_limit that bounds it.
 
+These study the plain LQR (conftest.PLAIN: no friction compensation, no governor), the shipped
+controller before issue 18, and the fixed bound that was its fix on this drive. The shipped
+controller no longer uses a fixed bound: its chatter governor (controller.governor) bounds the
+feedback only while the command oscillates, down to a 1 V floor, and the stick compensator's
+share is added outside any bound (docs/robust-default.md "Why a fixed bound cannot serve both
+drives"; tests/test_valve_chatter.py has the shipped controller on these rigs).
+
 All in simulated time (pendctl.simulate, lock-step): the same control path as the daemon.
 """
 
@@ -20,14 +27,14 @@ from pendctl.model import PlantParams, linearise
 from pendctl.model.linear import linearise_pneumatic
 from pendctl.simulate import simulate
 from pendctl.telemetry import STATE_CODES
-from tests.conftest import CONFIG, ROOT
+from tests.conftest import CONFIG, PLAIN, ROOT
 
 PNEUMATIC = ["rig.drive=pneumatic", "rig.friction.coulomb=0.0", "rig.friction.static=0.0"]
 DAC_LSB = 10.0 / 4095
 
 
 def _valve_after(sets: list[str], flick: float = 0.5, duration: float = 4.0, after: float = 2.5):
-    cfg = load_config(CONFIG, [*PNEUMATIC, *sets]).config
+    cfg = load_config(CONFIG, [*PLAIN, *PNEUMATIC, *sets]).config
     r = simulate(cfg, duration, [(1.0, flick)])
     t, v = r.column("t_s"), r.column("valve_v")
     return r, v[t >= after]
@@ -66,7 +73,9 @@ def test_the_bound_holds_the_nearby_pneumatic_rigs_after_a_1_rad_s_flick(sets):
 
 
 def test_the_valve_never_leaves_the_bound_while_running():
-    cfg = load_config(CONFIG, [*PNEUMATIC, "rig.delay_s=0.005", "controller.output_limit=1.5"]).config
+    """On the plain loop the bound is the valve's: a compensator's share (stick's pulses) would be
+    added outside it, and a governor would bound the feedback tighter than the flick needs."""
+    cfg = load_config(CONFIG, [*PLAIN, *PNEUMATIC, "rig.delay_s=0.005", "controller.output_limit=1.5"]).config
     r = simulate(cfg, 3.0, [(1.0, 1.0)])
     on = r.column("state") == STATE_CODES["RUNNING"]
     assert on.sum() > 100
@@ -76,10 +85,11 @@ def test_the_valve_never_leaves_the_bound_while_running():
 
 
 def test_output_limit_null_leaves_the_command_bit_identical():
-    """The default (null) is the shipped controller: the same command for the same estimate."""
-    a = ControlCycle(load_config(CONFIG).config).feedback
-    b = ControlCycle(load_config(CONFIG, ["controller.output_limit=5"]).config).feedback
-    c = ControlCycle(load_config(CONFIG, ["controller.output_limit=0.5"]).config).feedback
+    """The default (null) is no bound on the plain loop's feedback: the same command for the same
+    estimate (the shipped controller's governor and stick compensator act outside the feedback)."""
+    a = ControlCycle(load_config(CONFIG, list(PLAIN)).config).feedback
+    b = ControlCycle(load_config(CONFIG, [*PLAIN, "controller.output_limit=5"]).config).feedback
+    c = ControlCycle(load_config(CONFIG, [*PLAIN, "controller.output_limit=0.5"]).config).feedback
     for x in ([0.01, 0.02, 0.003, 0.05, 1e3], [0.0, 0.0, 0.2, 1.0, 0.0], [0.0, 0.0, -0.2, -1.0, 0.0]):
         u = a.update(x)
         assert b.update(x) == u if abs(u) <= 5 else abs(b.update(x)) == 5
