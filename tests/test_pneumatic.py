@@ -35,7 +35,7 @@ from pendctl.model.pneumatic_response import (
     steady_state,
     step_experiment,
 )
-from tests.conftest import load
+from tests.conftest import PLAIN, load
 
 PN = PneumaticParams()
 RHO0 = PN.reference_density
@@ -492,14 +492,16 @@ def test_bang_bang_valve_record_replayed_within_bounds_of_solve_ivp():
     not the integrator): replay that valve record open loop, 5 ms holds, through both, the
     pendulum hanging (upright it would fall without the loop)."""
     # the valve-chatter trip would stop that loop within a second: 199 swings in 1 s (a swing on
-    # every period at 200 Hz) lets it run here, the record is the point
-    rec = _closed_loop(200.0, overrides=(*PRE_RETUNE, "limits.max_valve_swings=199"))
+    # every period at 200 Hz) lets it run here, the record is the point. The plain LQR
+    # (conftest.PLAIN): the shipped chatter governor would bound that limit cycle to its 1 V
+    # floor (a 4-6 V record, ptp 3.3 V), no bang-bang record to replay
+    rec = _closed_loop(200.0, overrides=(*PLAIN, *PRE_RETUNE, "limits.max_valve_swings=199"))
     volts = rec.column("valve_v")
     assert np.ptp(volts[rec.column("t_s") > 1.0]) > 9.0  # it is the slamming record
     p = frictionless()
     err = replay_against_reference(PneumaticPlant(p), PneumaticPlant(p), 0.0, volts, 5e-3)
     # wide open most of the time: the laminar stiffness and the kinks of the opening law bite
-    # (measured here: 7e-5 m, 1.8e-4 rad, 140 Pa)
+    # (measured here on the plain loop's record: 4.0e-5 m, 3.3e-4 rad, 153 Pa)
     assert err[0] < 2e-4, err[0]
     assert err[2] < 5e-4, err[2]
     assert max(err[5], err[6]) < 500.0, err[5:7]
