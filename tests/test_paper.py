@@ -14,7 +14,7 @@ from pendctl.design import design
 from pendctl.design.margins import closed_loop_poles, controller_model, margins, plant_model, series
 from pendctl.simulate import SimResult, simulate
 from pendctl.telemetry import COLUMNS
-from tests.conftest import LONG_CONFIG, load
+from tests.conftest import LONG_CONFIG, PLAIN, load
 
 CALM_DEG = 0.5
 FIG4_CALM_S = 1.25  # README: calm 1.1 s after the flick at worst over seeds 1-3, both signs (1.08 s)
@@ -100,7 +100,9 @@ def test_friction_cannot_hide_a_loop_past_its_delay_margin():
     # Add whole samples of delay before the valve: within the delay margin the loop holds with
     # a quiet valve; one sample past it (where the eigenvalues say) the linear loop is unstable.
     # Stick friction bounds the oscillation, so the angle still calms: the valve shows it.
-    cfg = load()
+    # The plain LQR (conftest.PLAIN): the margin is the linear loop's; the shipped governor
+    # would bound that oscillation's command and the stick compensator would add its own pulses.
+    cfg = load(*PLAIN)
     d = margins(cfg, design(cfg)).checks["loop_as_run"]["unstable_at_samples"]
     assert d >= 5  # the delay margin: 4 added samples (20 ms) hold
     within = simulate(cfg, 12.0, [(2.0, 0.5)], backend=DelayedValve(cfg, d - 1)).summary()
@@ -110,19 +112,20 @@ def test_friction_cannot_hide_a_loop_past_its_delay_margin():
     assert past["valve_std_v"] > VALVE_STD_MAX_V  # ... the valve does not
     assert past["valve_std_v"] > 1.2 * within["valve_std_v"]
     # without friction nothing bounds it: never calm
-    free = load("plant.friction.model=none")
+    free = load(*PLAIN, "plant.friction.model=none")
     assert simulate(free, 12.0, [(2.0, 0.5)], backend=DelayedValve(free, d)).summary()["settle_s"] is None
 
 
-@pytest.mark.parametrize("dw", [0.5, -0.5])
-def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
-    # The shipped controller (designed on (1)) on the two-chamber pneumatic drive: the angle
-    # calms as on (1), and so does the valve (the pre-retune tuning calmed the angle as fast
-    # while the valve slammed 0-10 V, std 4.2 V: what the valve figures are for)
+CHATTER_BAND_RMS_MAX_V = 0.2  # the valve's RMS in 5-40 Hz when calm: 0.15-0.165 V (0.10 plain)
+
+
+def _pneumatic_fig4(dw: float, *sets: str) -> tuple[SimResult, dict, np.ndarray, float]:
+    """Fig. 4's run on the two-chamber pneumatic drive: the result, its summary, the valve in the
+    steady window and its period."""
     from drivers.sim.rig import SimRig
     from pendctl.model.pneumatic import PneumaticPlant
 
-    cfg = load()
+    cfg = load(*sets)
     rig = SimRig(cfg)
     rig.plant = PneumaticPlant(rig.plant.params)
     rig.plant.set_state((0.0, 0.0, 0.0, 0.0, 0.0))
@@ -130,15 +133,43 @@ def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
     s = r.summary()
     assert not s["fell"] and s["settle_s"] is not None and s["settle_s"] <= FIG4_CALM_S, s
     assert s["valve_std_v"] < VALVE_STD_MAX_V, s
-    # no chatter behind it: on this drive the valve's slow wander is smaller than on (1) (0.13
-    # of its variance below 5 Hz against 0.45), so most of it is sensor noise above 40 Hz (0.63)
-    # and the share above 5 Hz (0.86) says nothing; a chatter would fill 5-40 Hz (0.24 measured)
     t0, t1 = s["valve_window_s"]
     t, v = r.column("t_s"), r.column("valve_v")
-    x = v[(t >= t0) & (t < t1)]
-    power = np.abs(np.fft.rfft(x - x.mean())) ** 2
-    freq = np.fft.rfftfreq(x.size, t[1] - t[0])
-    assert power[(freq > 5.0) & (freq < 40.0)].sum() < 0.35 * power.sum(), s
+    return r, s, v[(t >= t0) & (t < t1)], t[1] - t[0]
+
+
+def _band(x: np.ndarray, period: float, lo: float, hi: float) -> tuple[float, float]:
+    """The share of x's variance in (lo, hi) Hz, and its RMS there [x's unit] (Parseval)."""
+    spec = np.abs(np.fft.rfft(x - x.mean())) ** 2
+    freq = np.fft.rfftfreq(x.size, period)
+    inside = spec[(freq > lo) & (freq < hi)].sum()
+    return float(inside / spec.sum()), float(math.sqrt(2.0 * inside) / x.size)
+
+
+@pytest.mark.parametrize("dw", [0.5, -0.5])
+def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
+    # The shipped controller (designed on (1)) on the two-chamber pneumatic drive: the angle
+    # calms as on (1), and so does the valve (the pre-retune tuning calmed the angle as fast
+    # while the valve slammed 0-10 V, std 4.2 V: what the valve figures are for).
+    # No chatter behind it. On this drive the valve's slow wander is small, so most of its
+    # variance is above 5 Hz and that share says nothing; a chatter would fill 5-40 Hz. On the
+    # plain LQR that band holds 0.23 of the variance. The shipped stick compensator adds
+    # pulses there by design while the slider sticks (its share alone: 0.11-0.12 V std, 0.40 of
+    # it in the band), so the band's share is 0.37-0.43 and measures the compensator, not a
+    # limit cycle. Quiet is then an amount: the valve's RMS in 5-40 Hz stays under 0.2 V
+    # (0.15-0.165 V measured), where a chatter puts 1-3 V (docs/robust-default.md) and the
+    # governor acts at 0.4 V above 4 Hz.
+    _, s, x, period = _pneumatic_fig4(dw)
+    assert _band(x, period, 5.0, 40.0)[1] < CHATTER_BAND_RMS_MAX_V, s
+
+
+@pytest.mark.parametrize("dw", [0.5, -0.5])
+def test_fig4_on_the_pneumatic_rig_with_the_plain_lqr_leaves_5_40_hz_quiet(dw):
+    """The plain LQR (conftest.PLAIN), without the compensator's pulses: under 0.35 of the
+    valve's variance in 5-40 Hz (0.23 measured), and well under the shipped loop's amount."""
+    _, s, x, period = _pneumatic_fig4(dw, *PLAIN)
+    share, rms = _band(x, period, 5.0, 40.0)
+    assert share < 0.35 and rms < 0.75 * CHATTER_BAND_RMS_MAX_V, (share, rms, s)
 
 
 def _band_share(r, t0: float, t1: float, band: tuple[float, float]) -> float:
@@ -164,16 +195,19 @@ def test_fig5_long_pendulum_with_the_short_controller_rings_but_holds():
     # The controller (gain and Kalman filter) designed for L = 0.18 m runs on L = 0.36 m.
     # The stroke limit is widened to 0.23 m (20 mm before the end caps) so that a flick
     # big enough to pass 10 deg has room to be caught, as on the paper's rig.
-    wide = "limits.stroke=0.23"
-    short_cycle = ControlCycle(load(wide))
-    r = simulate(load(wide, path=LONG_CONFIG), 25.0, [(5.0, FIG5_FLICK)], cycle=short_cycle)
+    # The plain LQR (conftest.PLAIN), the paper's controller: the ring is its linear loop's
+    # lightly damped mode. The shipped governor contracts on the flick's own step in the command
+    # and damps the ring (test below).
+    wide = ("limits.stroke=0.23", *PLAIN)
+    short_cycle = ControlCycle(load(*wide))
+    r = simulate(load(*wide, path=LONG_CONFIG), 25.0, [(5.0, FIG5_FLICK)], cycle=short_cycle)
     s = r.summary()
     assert not s["fell"], s["trip"]
     assert s["max_angle_deg"] > 10.0  # it recovered from beyond 10 deg
     # What runs is the short controller's Kalman loop closed on the long plant: stable, with
     # a lightly damped 2-3 Hz mode that the same loop on the short plant does not have.
     rate = short_cycle.report.rate_hz
-    ctrl = controller_model(load(wide), short_cycle.report)
+    ctrl = controller_model(load(*wide), short_cycle.report)
     on_long = closed_loop_poles(series(ctrl, plant_model(design(load(path=LONG_CONFIG)))))
     on_short = closed_loop_poles(series(ctrl, plant_model(short_cycle.report)))
     assert np.abs(on_long).max() < 1.0
@@ -183,10 +217,29 @@ def test_fig5_long_pendulum_with_the_short_controller_rings_but_holds():
     assert _modes(on_short, rate)[1].min() > 0.5
     # and the run shows it: the flick rings at 2-3 Hz for seconds, where the short pendulum
     # under the same controller calms as in Fig. 4
-    same_on_short = simulate(load(wide), 25.0, [(5.0, FIG5_FLICK)], cycle=ControlCycle(load(wide)))
+    same_on_short = simulate(load(*wide), 25.0, [(5.0, FIG5_FLICK)], cycle=ControlCycle(load(*wide)))
     assert _band_share(r, 5.5, 8.5, (1.5, 3.5)) > 0.5 > 4 * _band_share(same_on_short, 5.5, 8.5, (1.5, 3.5))
     settle_short = same_on_short.summary()["settle_s"]
     assert s["settle_s"] is not None and s["settle_s"] > 2 * settle_short
+
+
+def test_fig5_with_the_shipped_controller_holds_the_flick_with_the_ring_damped():
+    """The shipped controller on the same run. The flick's step in the feedback's command has
+    content above the governor's 4 Hz high-pass, so the bound contracts in the period after it
+    (5.005 s) and reaches the 1 V floor 0.54 s later; the 2-3 Hz ring is then damped (23 % of
+    the angle's variance in 1.5-3.5 Hz against 71 % on the plain LQR), the peak is 9.0 deg, and
+    the slider reaches 202 mm. It holds and calms after 2.76 s, still more than twice the short
+    pendulum's 1.11 s. (It cannot show Fig. 5's > 10 deg: 1.2 rad/s runs the slider into the
+    stroke limit, as on the plain LQR.)"""
+    wide = "limits.stroke=0.23"
+    cycle = ControlCycle(load(wide))
+    r = simulate(load(wide, path=LONG_CONFIG), 25.0, [(5.0, FIG5_FLICK)], cycle=cycle)
+    s = r.summary()
+    assert not s["fell"], s["trip"]
+    assert 8.0 < s["max_angle_deg"] < 10.0 and s["max_slider_m"] < 0.215, s
+    assert _band_share(r, 5.5, 8.5, (1.5, 3.5)) < 0.35
+    short = simulate(load(wide), 25.0, [(5.0, FIG5_FLICK)], cycle=ControlCycle(load(wide))).summary()
+    assert s["settle_s"] is not None and s["settle_s"] > 2 * short["settle_s"]
 
 
 @pytest.mark.parametrize("dw", [0.5, -0.5])
