@@ -17,9 +17,11 @@ from pendctl.telemetry import COLUMNS
 from tests.conftest import LONG_CONFIG, PLAIN, load
 
 CALM_DEG = 0.5
-FIG4_CALM_S = 1.25  # README: calm 1.1 s after the flick at worst over seeds 1-3, both signs (1.08 s)
-VALVE_STD_MAX_V = 0.35  # README: the valve's steady-state standard deviation is 0.27-0.28 V there
-VALVE_HF_MAX = 0.75  # and 0.59-0.63 of its variance lies above 5 Hz (sensor noise, mostly > 40 Hz)
+FIG4_CALM_S = 1.25  # README: calm 0.89 s after the flick at worst over seeds 1-3, both signs (1.08 s plain)
+VALVE_STD_MAX_V = 0.35  # README: the valve's steady-state standard deviation is 0.28-0.30 V there
+# and 0.64-0.74 of its variance lies above 5 Hz (sensor noise, mostly > 40 Hz, and the stick
+# compensator's pulses; 0.58-0.63 on the plain LQR)
+VALVE_HF_MAX = 0.75
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
