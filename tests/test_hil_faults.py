@@ -26,6 +26,7 @@ import pytest
 
 from drivers.factory import make_backend
 from pendctl.config import load_config
+from tests.conftest import PLAIN
 from tests.hil import (
     HIL,
     LSB,
@@ -70,7 +71,12 @@ def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     settle(1.0)
     for _ in range(3):
         ensure_running(sd, d)
-        sd.ctl(cmd="flick", dw=3.0)  # offline: the slider runs past 0.2 m with the angle near 3 deg
+        # offline (pendctl simulate, config/hil.yaml as shipped): 2.4 rad/s runs the slider past
+        # 0.2 m with the angle near 1 deg, the middle of the 2.0-2.8 rad/s that do with it under
+        # 10 deg. Not more: the chatter governor contracts on the slam a big flick starts with, and
+        # from 3 rad/s the pendulum reaches the 20 deg angle limit first (the plain LQR held
+        # 3 rad/s to the stroke limit at 3 deg)
+        sd.ctl(cmd="flick", dw=2.4)
         st = d.wait_state("FAULT", 10)
         if st["trip"]["reason"] != "stroke" and stall_trip(st, sd):
             continue  # a stall tripped it first: stand it up, reset, flick again
@@ -181,11 +187,15 @@ def test_angle_wire_break_trips_within_two_cycles(hil):
 
 
 # ---------------------------------------------------------------------------- 3b. valve chatter
+PNEUMATIC_5MS = ("--set", "rig.drive=pneumatic", "--set", "rig.delay_s=0.005")  # simdaq's truth
+
+
 def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(hil):
     """The truth the daemon has not met before: the pneumatic drive with 5 ms of I/O delay. The
-    shipped loop slams 0-10 V there (40 swings a second); the daemon trips valve_chatter on the
-    fifth swing within a second, says so in status and in one trip event, and writes the null."""
-    sd, d = hil.lockstep(simdaq_args=("--set", "rig.drive=pneumatic", "--set", "rig.delay_s=0.005"))
+    plain LQR (the controller before issue 18, tests/conftest.PLAIN, set on the daemon's side)
+    slams 0-10 V there (40 swings a second); the daemon trips valve_chatter on the fifth swing
+    within a second, says so in status and in one trip event, and writes the null."""
+    sd, d = hil.lockstep(*PLAIN, simdaq_args=PNEUMATIC_5MS)
     t = sd.wait_sim(1.0)
     sd.ctl(cmd="flick", dw=0.5)
     st = d.wait_state("FAULT", 20)
@@ -205,6 +215,45 @@ def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(
     trips = [e for e in d.events() if e.get("event") == "trip"]
     assert [e["reason"] for e in trips] == ["valve_chatter"], trips
     assert at_null(sd.truth()["valve_v"])
+
+
+def test_the_shipped_controller_holds_the_delayed_pneumatic_rig_after_the_same_flick(hil):
+    """Issue 18's goal across the process boundary: the same simdaq truth (pneumatic, 5 ms) and
+    the same flick, the daemon on config/hil.yaml as shipped (stick compensation, the chatter
+    governor). It holds: no trip, the valve driven (not at its null, not slamming rail to rail)
+    and the pendulum up for 8 simulated seconds after the flick. Lock step: a VM stall pauses
+    both processes and changes nothing."""
+    sd, d = hil.lockstep(simdaq_args=PNEUMATIC_5MS)
+    t = sd.wait_sim(1.0)
+    sd.ctl(cmd="flick", dw=0.5)
+    sd.wait_sim(t + 8.0, timeout=60)
+    st = d.status()
+    assert st["state"] == "RUNNING", st["trip"]
+    assert st["cycle"]["arms"] == 1
+    rec = sd.record()
+    flick = rec.events("flick")[-1]
+    assert flick["t_sim_s"] - t < 0.1
+    after = rec.sim_window(flick["t_sim_s"], t + 8.0)
+    dac = [r["valve_v"] for r in after if r["dac"]]
+    assert len(dac) > 1000, len(dac)  # 8 s at 200 Hz, every cycle drove the valve ...
+    assert not all(at_null(v) for v in dac)
+    # the flick's first cycles may reach a rail (the governor acts only once the command has
+    # oscillated); from a second after it the command stays off the rails
+    calm = [r["valve_v"] for r in after if r["dac"] and r["t_sim_s"] > flick["t_sim_s"] + 1.0]
+    # the flick's swing is a few degrees (docs/robust-default.md: 3-4.5 deg at 15 ms); the angle
+    # limit is 20 deg, the stroke limit 0.2 m
+    peak = max(abs(r["angle_rad"]) for r in after)
+    late = [r for r in after if r["t_sim_s"] > flick["t_sim_s"] + 4.0]
+    print(f"shipped, pneumatic 5 ms: peak |angle| {peak:.3f} rad after the flick, "
+          f"{max(abs(r['angle_rad']) for r in late):.4f} rad from 4 s on, slider "
+          f"{max(abs(r['slider_m']) for r in after):.3f} m; valve {min(dac):.2f}-{max(dac):.2f} V, "
+          f"{min(calm):.2f}-{max(calm):.2f} V from 1 s on")
+    assert min(calm) > 0.5 and max(calm) < 9.5, (min(calm), max(calm))  # ... and does not slam it
+    assert peak < 0.15, peak
+    assert max(abs(r["angle_rad"]) for r in late) < 0.05
+    assert max(abs(r["slider_m"]) for r in after) < 0.15
+    trips = [e for e in d.events() if e.get("event") == "trip"]
+    assert trips == [], trips
 
 
 # ---------------------------------------------------------------------------- 4. DRDY stuck
