@@ -27,7 +27,7 @@ from pendctl.control.cycle import ControlCycle
 from pendctl.errors import ConfigError
 from pendctl.model import PlantParams, PneumaticParams, PneumaticPlant
 from pendctl.simulate import simulate
-from tests.conftest import CONFIG, ROOT, load
+from tests.conftest import CONFIG, PLAIN, ROOT, load
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from mismatch_table import cases, run_case
@@ -209,10 +209,13 @@ def test_calibrate_recovers_an_unzeroed_pot_and_then_the_loop_balances(tmp_path,
     assert z.slider == pytest.approx(0.0, abs=2 * LSB)
     # uncalibrated, the controller balances a pendulum it believes upright at 0.015 rad: the
     # truth must be upright (or the slider accelerates for ever), so the loop settles where the
-    # gain's slider term cancels that angle, q1 = -K_q2 / K_q1 * 0.015 rad (about 0.1 m here)
-    blind_cycle = ControlCycle(lc.config)
+    # gain's slider term cancels that angle, q1 = -K_q2 / K_q1 * 0.015 rad (about 0.1 m here).
+    # That is plain state feedback's equilibrium (PLAIN): the shipped stick compensation doubles
+    # the angle gains while the slider sticks, and so settles farther out (0.137 m here)
+    blind_cfg = load_config(CONFIG, [*sets, *PLAIN]).config
+    blind_cycle = ControlCycle(blind_cfg)
     k = blind_cycle.report.K.ravel()
-    blind = simulate(lc.config, 12.0, FLICK, cycle=blind_cycle)
+    blind = simulate(blind_cfg, 12.0, FLICK, cycle=blind_cycle)
     t = blind.column("t_s")
     off = blind.column("slider_m")[t > 8.0].mean()
     wrong = UNZEROED_V * lc.config.sensors.angle.scale
@@ -306,11 +309,12 @@ def test_without_a_stop_the_pendulum_falls_through():
 
 
 # ---------------------------------------------------------------------- the mismatch table
-# From `python benchmarks/mismatch_table.py` (12 s, flick 0.5 rad/s at 2 s, seed 1, the
-# retuned defaults), with margin: every case held; max angle <= 1.76 deg; settle <= 1.02 s and
-# residual <= 0.41 deg except K x0.7 (7.30 s), tau x2 (9.94 s) and friction 5 / 10 N (8.89 /
-# 9.11 s: the stick-slip limit cycle), residual <= 1.26 deg.
-SLOW_TO_CALM = {"K x0.7", "tau x2", "friction 5 N", "friction 10 N"}
+# From `python benchmarks/mismatch_table.py` (12 s, flick 0.5 rad/s at 2 s, seed 1, the shipped
+# controller: stick compensation and the chatter governor, issue 18), with margin: every case
+# held; max angle <= 1.78 deg; settle <= 0.96 s and residual <= 0.33 deg except friction 10 N
+# (9.93 s, 0.62 deg: the stick-slip limit cycle). The plain LQR calmed K x0.7, tau x2 and
+# friction 5 N only after 7-10 s too; stick compensation brings them under a second.
+SLOW_TO_CALM = {"friction 10 N"}
 CASES = cases(load())
 
 
