@@ -1,6 +1,7 @@
 # pendctl hardware-in-the-loop (HIL): the real daemon and the real PCL-812PG register-level
 # driver, over the serial bridge, against `pendctl simdaq` (a simulated card and rig in another
-# process) on a pseudo-terminal, or on a second PC behind a null-modem cable. See HIL.md.
+# process) on a pseudo-terminal, or on a second PC behind a null-modem cable. See README.md
+# "Hardware in the loop" and docs/hardware.md "Port I/O: the serial bridge".
 #
 #   first:       mkdir -p /tmp/pendctl-hil   (the daemon creates no socket folder but /run/pendctl)
 #   terminal 1:  pendctl simdaq --config config/hil.yaml --control /tmp/pendctl-hil/simdaq.sock

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "pendulum.yaml"
 NULL_V = 5.0  # valve.null_voltage in config/pendulum.yaml
 LSB = 10.0 / 4095  # one D/A step: the cycle writes the code nearest the null (5.0012 V)
-# this VM stalls for several ms (HARDWARE.md): keep the latency trip out of the way of the
+# this VM stalls for several ms (docs/hardware.md): keep the latency trip out of the way of the
 # tests that are not about it, so a stall does not drop the pendulum mid-test
 RELAXED = ("limits.max_latency_ms=150",)
 

@@ -11,7 +11,7 @@
   a failure report.
 
 Every wait is bounded. Nothing asserts a tight timing: this VM stalls for several ms at a
-time (HARDWARE.md); counts of cycles come from simdaq's record, which stalls do not change.
+time (docs/hardware.md); counts of cycles come from simdaq's record, which stalls do not change.
 """
 
 from __future__ import annotations

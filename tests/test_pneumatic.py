@@ -216,7 +216,7 @@ def test_closed_valve_air_spring_conserves_energy_and_rings_at_its_frequency():
 def test_air_spring_frequency_is_plausible_and_stiffens_toward_the_ends():
     plant = PneumaticPlant(frictionless())
     mid = air_spring_hz(plant)
-    assert 2.0 <= mid <= 4.0  # HARDWARE.md: "near 3 Hz" for this cylinder at mid-stroke
+    assert 2.0 <= mid <= 4.0  # docs/pneumatic-model.md: 2.59 Hz at mid-stroke, 6 bar
     assert air_spring_hz(plant, 0.2) > mid
     assert air_spring_hz(plant, 0.2) == pytest.approx(air_spring_hz(plant, -0.2))
 

@@ -28,7 +28,7 @@ import math
 from typing import Any
 
 from drivers.base import ConversionTimeout, DriverError, LinkTooSlow
-from drivers.pcl812.portio import (  # the register offsets from the base address (HARDWARE.md)
+from drivers.pcl812.portio import (  # the register offsets from the base address (docs/hardware.md)
     AD_HI,
     AD_LO,
     CLEAR,

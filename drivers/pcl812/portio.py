@@ -50,7 +50,7 @@ WRITE, READ, POLL, DELAY, CONVERT, DAC = 1, 2, 3, 4, 5, 6
 POLL_TIMEOUT = -1
 Op = tuple[int, int, int, int]
 
-# PCL-812PG register offsets from the base address (HARDWARE.md), for the compound ops
+# PCL-812PG register offsets from the base address (docs/hardware.md), for the compound ops
 AD_LO, AD_HI, CLEAR, GAIN, MUX, MODE, TRIGGER = 4, 5, 8, 9, 10, 11, 12
 DA_LO = {1: 4, 2: 6}
 DA_HI = {1: 5, 2: 7}

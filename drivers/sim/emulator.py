@@ -1,6 +1,6 @@
 """A register-level emulator of the PCL-812PG over a :class:`SimRig`.
 
-It answers ``inb``/``outb`` at the card's 16 ports as the card would (HARDWARE.md):
+It answers ``inb``/``outb`` at the card's 16 ports as the card would (docs/hardware.md):
 
 - A/D: mode (11), multiplexer (10), gain (9), clear (8), software trigger (12).
   The trigger samples the input (sample and hold) and starts a conversion; DRDY

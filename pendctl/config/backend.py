@@ -28,7 +28,7 @@ class SimConfig(Section):
 
 
 class Pcl812Config(Section):
-    """PCL-812PG at register level; see HARDWARE.md for the register map."""
+    """PCL-812PG at register level; see docs/hardware.md for the register map."""
 
     base_address: Annotated[int, Field(ge=0, le=0xFFF0)] = 0x220
     transport: Literal["devport", "serial"] = "devport"

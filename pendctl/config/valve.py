@@ -15,7 +15,7 @@ from pydantic import Field, model_validator
 from pendctl.config.base import Section, between
 
 # [0, 10 V]: the PCL-812PG D/A is straight binary, 0-5 V or 0-10 V by jumper (an external
-# reference at most 10 V), and the FESTO MPYE takes a 0-10 V command (HARDWARE.md)
+# reference at most 10 V), and the FESTO MPYE takes a 0-10 V command (docs/hardware.md)
 Volts = Annotated[float, between(0.0, 10.0)]
 NULL_MARGIN = 0.10  # the null at least this fraction of the span from either end of it
 NULL_TOLERANCE_V = 10.0 / 4095  # one LSB of a 12-bit D/A over 0-10 V (2.44 mV)

@@ -9,7 +9,7 @@ With full state measured, L(z) = K (zI - Ad)^-1 Bd.
 
 Margins come from a dense, adaptive frequency response on the state-space
 matrices (python-control's discrete margins are wrong on this loop, see
-HARDWARE.md "Stability-margin conventions"), and are checked independently by
+docs/hardware.md "Stability-margin conventions"), and are checked independently by
 closed-loop eigenvalues: the gains at which they leave the unit circle
 (:func:`eigen_gain_margins`) and the smallest added input delay, whole samples
 or fractional through the ZOH with a fractional input delay (the modified-z
