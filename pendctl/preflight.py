@@ -49,6 +49,7 @@ from pendctl.config.backend import MAX_SUBSTEPS
 from pendctl.config.daemon import RUNTIME_DIR
 from pendctl.config.loader import read_bounded
 from pendctl.config.root import stroke_problem
+from pendctl.daemon.free_run import check_free_run
 from pendctl.errors import ConfigError
 
 SUN_PATH_MAX = 107  # bytes of a Unix socket path, without the terminating NUL (Linux sun_path)
@@ -247,8 +248,7 @@ def _sim_substeps(lc: LoadedConfig, period: float) -> int:
 
 
 def _telemetry(lc: LoadedConfig) -> tuple[int, int]:
-    from pendctl.daemon.supervisor import telemetry_capacity
-    from pendctl.telemetry import COLUMNS
+    from pendctl.telemetry import COLUMNS, telemetry_capacity
 
     cfg = lc.config
     rows = telemetry_capacity(cfg.controller.rate_hz, cfg.daemon.flight_recorder_s)
@@ -261,29 +261,6 @@ def _telemetry(lc: LoadedConfig) -> tuple[int, int]:
             f"{MAX_TELEMETRY_BYTES >> 20} MiB (this one needs {size / 2**20:.0f} MiB: {rows} rows of "
             f"{len(COLUMNS)} numbers)")
     return rows, size
-
-
-def check_free_run(lc: LoadedConfig) -> None:
-    """daemon.free_run only where the far side is provably simulated.
-
-    The rule Daemon._check_free_run applies after its "starting" line; here before it, so
-    check-config applies it too (the daemon's copy can call this one).
-    """
-    cfg = lc.config
-    b = cfg.backend
-    if not cfg.daemon.free_run:
-        return
-    if b.kind == "sim" and b.sim.mode == "lockstep":
-        return
-    if b.kind == "pcl812" and b.pcl812.transport == "serial":
-        from drivers.pcl812.bridge import is_pseudo_terminal
-
-        if is_pseudo_terminal(b.pcl812.device):
-            return
-    raise ConfigError(f"config error: {lc.source('daemon.free_run')}: daemon.free_run: got true, expected "
-                      "false unless the rig is simulated in lock step (backend.sim.mode: lockstep, or "
-                      f"pendctl simdaq --lockstep on a pseudo-terminal); {b.kind} "
-                      f"{b.pcl812.device if b.kind == 'pcl812' else b.sim.mode} is not")
 
 
 def _path_text(key: str, raw: str, lc: LoadedConfig) -> Path:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import csv
 import io
+import math
 import os
 import re
 import stat
@@ -31,6 +32,12 @@ COLUMNS = (
 NCOLS = len(COLUMNS)
 STATE_CODES = {"IDLE": 0, "RUNNING": 1, "FAULT": 2}
 EXPERIMENT_CODES = {"drive": 1, "friction": 2, "swing": 3, "steps": 4}
+
+
+def telemetry_capacity(rate_hz: float, recorder_s: float) -> int:
+    """Rows of the daemon's ring: the flight recorder's span plus 5 s, so readers never race
+    the writer (at least 256)."""
+    return max(256, math.ceil((recorder_s + 5.0) * rate_hz))
 
 
 class Telemetry:

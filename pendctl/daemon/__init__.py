@@ -14,4 +14,6 @@ One module a job:
 - :mod:`.monitor`     state changes, trips, stats lines, STATUS=, exit_on_fault
 - :mod:`.supervisor`  wiring: the only place a backend is connected to the control path
 - :mod:`.bench`       the loop with the valve held at null, beside cyclictest
+- :mod:`.free_run`    daemon.free_run's rule (preflight applies it too; the daemon never
+                      imports :mod:`pendctl.preflight`)
 """

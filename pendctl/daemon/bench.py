@@ -25,9 +25,9 @@ from pendctl.config import LoadedConfig
 from pendctl.control.cycle import ControlCycle
 from pendctl.daemon import realtime
 from pendctl.daemon.loop import FixedRateLoop, LoopStats
-from pendctl.daemon.supervisor import ValveGuard, telemetry_capacity
+from pendctl.daemon.supervisor import ValveGuard
 from pendctl.runner import CycleRunner
-from pendctl.telemetry import Telemetry
+from pendctl.telemetry import Telemetry, telemetry_capacity
 
 HIST_MAX_US = 50_000
 STAT_KEYS = ("min", "p50", "p99", "max")

@@ -28,7 +28,6 @@ Order of events:
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import signal
 import sys
@@ -47,6 +46,7 @@ from pendctl.config import DaemonConfig, LoadedConfig
 from pendctl.control.cycle import ControlCycle
 from pendctl.control.safety import FAULT
 from pendctl.daemon import realtime
+from pendctl.daemon.free_run import check_free_run
 from pendctl.daemon.lock import InstanceLock
 from pendctl.daemon.logs import LogWriter, get_logger
 from pendctl.daemon.loop import FixedRateLoop, LoopNotRunning, LoopStats
@@ -58,9 +58,8 @@ from pendctl.daemon.server import ControlServer, Lossy, Reply
 from pendctl.design import design
 from pendctl.design.lqr import DesignError
 from pendctl.errors import UserError
-from pendctl.preflight import check_free_run
 from pendctl.runner import CycleRunner
-from pendctl.telemetry import COLUMNS, Telemetry, pack_rows
+from pendctl.telemetry import COLUMNS, Telemetry, pack_rows, telemetry_capacity
 
 DEFAULT_RUNTIME_DIR = Path(DaemonConfig().socket).parent  # /run/pendctl: the only folder created
 MAX_TRIP_MARKS = 64
@@ -138,11 +137,6 @@ class ValveGuard:
 
     def stats(self) -> dict[str, Any]:
         return self.backend.stats()
-
-
-def telemetry_capacity(rate_hz: float, recorder_s: float) -> int:
-    """Room for the flight recorder's span plus 5 s, so readers never race the writer."""
-    return max(256, math.ceil((recorder_s + 5.0) * rate_hz))
 
 
 class Daemon:
@@ -241,7 +235,7 @@ class Daemon:
 
     def _run(self) -> int:
         self._build()
-        check_free_run(self.lc)  # preflight's rule, also for a Daemon built without the CLI
+        check_free_run(self.lc)  # preflight's rule too, also for a Daemon built without the CLI
         old_handlers = self._handle_signals()
         try:
             self.server.prepare_folder()
