@@ -1,6 +1,9 @@
 # pendctl on the lab PC: the Petric & Situm rig through the PCL-812PG card (/dev/port).
 # Install as /etc/pendctl/pendctl.yaml (README: Installing on the lab PC). Measure the
 # sensor scalings of YOUR reference cards and put them below, then `pendctl calibrate`.
+# Unlike the other variants this file is whole, not `extends: pendulum.yaml`: it is installed
+# alone (scripts/install-lab.sh copies it, and only it, to /etc/pendctl/), and the config a real
+# rig runs must not change when the simulated rig's file does.
 #
 # SI units throughout (m, kg, s, rad, Pa, V, N) unless a key's name says
 # otherwise (max_latency_ms, derivative_cutoff_hz). Every key is validated:

@@ -1,5 +1,5 @@
-"""Loading: YAML to a validated :class:`Config`, included fragments, ``--set`` overrides,
-one-line errors.
+"""Loading: YAML to a validated :class:`Config`, a base config it extends, included fragments,
+``--set`` overrides, one-line errors.
 
 A config file is input a user (or anyone who can write the file) controls, so
 reading it is bounded: a regular file only (a FIFO would block, /dev/zero never
@@ -32,6 +32,7 @@ MAX_BYTES = 1_000_000  # a config is a few kB
 MAX_NODES = 10_000  # a full config is ~250 nodes
 MAX_DEPTH = 32  # the deepest key (controller.lqr.Q[i][j]) is 5 levels down
 MAX_INT_DIGITS = 30  # the widest integer key (rig.seed) has 20
+MAX_EXTENDS = 8  # bases in one chain (the shipped variants extend pendulum.yaml directly)
 
 
 class YAMLRefused(yaml.MarkedYAMLError):
@@ -472,28 +473,82 @@ def _includes(data: dict[str, Any], p: Path, overrides: list[str]) -> list[Path]
     return [q if q.is_absolute() else base / q for q in (Path(n).expanduser() for n in names)]
 
 
-def load_config(path: str | os.PathLike[str], overrides: list[str] | None = None) -> LoadedConfig:
-    """Read, lay the included fragments on, override and validate; raises :class:`ConfigError`
-    with one line a problem.
+def _absolute_includes(data: dict[str, Any], folder: Path) -> None:
+    """A base's ``include:`` names, made absolute from the base's own folder (the variant that
+    inherits them lives elsewhere, perhaps); a value of the wrong kind is left for _includes."""
+    value = data.get("include")
+    names = value if isinstance(value, list) else [value]
+    if value is not None and names and all(isinstance(n, str) and n for n in names):
+        paths = [str(q if q.is_absolute() else folder / q) for q in (Path(n).expanduser() for n in names)]
+        data["include"] = paths if isinstance(value, list) else paths[0]
 
-    ``include: FILE`` (or a list) at the top level lays config fragments over this file, in
-    order: a fragment's keys win over the file's (it holds measured values, e.g. those `pendctl
-    identify --write` fitted), ``--set`` wins over both. Paths are relative to the config's
-    folder (``--set include=FILE``: to the folder the command runs in); a fragment includes
-    nothing further.
+
+def _read_chain(p: Path) -> tuple[dict[str, Any], list[Path]]:
+    """``p``'s mapping laid over the base it ``extends:`` (and that base's over its own ...), and
+    the bases, nearest first. A missing base, a cycle or a chain too long is one line."""
+    data = _read_yaml(p)
+    chain = [p]
+    layers = [data]
+    while "extends" in layers[-1]:
+        cur = chain[-1]
+        value = layers[-1].pop("extends")
+        if not isinstance(value, str) or not value.strip():
+            raise ConfigError(f"config error: {cur}: extends: got {_format_value(value)}, expected the "
+                              "file name of a base config (relative to this file's folder)")
+        q = Path(value).expanduser()
+        base = q if q.is_absolute() else cur.parent / q
+        if not os.path.lexists(base):
+            raise ConfigError(f"config error: {cur}: extends: {base}: no such file, expected a base config")
+        seen = next((c for c in chain if os.path.realpath(c) == os.path.realpath(base)), None)
+        if seen is not None:
+            raise ConfigError(f"config error: {cur}: extends: {base}: a cycle ({seen} is already in the "
+                              f"chain {' -> '.join(map(str, chain))}), expected a base that does not "
+                              "extend this file")
+        if len(chain) > MAX_EXTENDS:
+            raise ConfigError(f"config error: {cur}: extends: {base}: a chain of more than {MAX_EXTENDS} "
+                              f"bases from {p}, expected a few")
+        layer = _read_yaml(base)
+        _absolute_includes(layer, base.parent)
+        chain.append(base)
+        layers.append(layer)
+    merged = layers[-1]
+    for layer in reversed(layers[:-1]):
+        _merge(merged, layer)
+    return merged, chain[1:]
+
+
+def load_config(path: str | os.PathLike[str], overrides: list[str] | None = None) -> LoadedConfig:
+    """Read, lay the file on its base, lay the included fragments on, override and validate;
+    raises :class:`ConfigError` with one line a problem.
+
+    ``extends: FILE`` at the top level makes this file a variant of a base config (relative to
+    this file's folder): the base is loaded first (with its own ``extends:``, a chain without
+    cycles) and this file's keys are laid over it, mappings merged key by key, lists and
+    scalars replaced. ``include: FILE`` (or a list) at the top level then lays config fragments
+    over the result, in order: a fragment's keys win over the file's (it holds measured values,
+    e.g. those `pendctl identify --write` fitted), ``--set`` wins over both. Paths are relative
+    to the config's folder (``--set include=FILE``: to the folder the command runs in; a base's
+    includes: to the base's folder); a fragment includes and extends nothing further. Paths
+    inside the config (e.g. sensors.calibration_file) are relative to the file given, whichever
+    file of the chain sets them; an error line names the file given.
     """
     p = Path(path)
-    data = _read_yaml(p)
     overrides = list(overrides or [])
+    for text in overrides:
+        if parse_override(text)[0] == ["extends"]:
+            raise ConfigError("config error: --set extends: a base config is named in the file "
+                              "(extends: FILE at its top level), expected a key to set")
+    data, bases = _read_chain(p)
     included: dict[str, set[str]] = {}
     for inc in _includes(data, p, overrides):
         if not os.path.lexists(inc):
             raise ConfigError(f"config error: {p}: include: {inc}: no such file, expected a config "
                               "fragment (e.g. from pendctl identify --write)")
         frag = _read_yaml(inc)
-        if "include" in frag:
-            raise ConfigError(f"config error: {inc}: include: a fragment included by {p} includes "
-                              "another, expected values only")
+        for key, verb in (("include", "includes another"), ("extends", "extends a base")):
+            if key in frag:
+                raise ConfigError(f"config error: {inc}: {key}: a fragment included by {p} {verb}, "
+                                  "expected values only")
         _merge(data, frag)
         included[str(inc)] = _leaves(frag)
     touched = apply_overrides(data, [o for o in overrides if parse_override(o)[0] != ["include"]])
@@ -501,19 +556,21 @@ def load_config(path: str | os.PathLike[str], overrides: list[str] | None = None
         cfg = Config.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(_error_lines(exc, str(p), touched, included)) from None
-    return LoadedConfig(cfg, p.resolve(), overrides, [str(i) for i in included])
+    return LoadedConfig(cfg, p.resolve(), overrides, [str(i) for i in included], [str(b) for b in bases])
 
 
 class LoadedConfig:
     """A validated config with where it came from (for status and calibration paths)."""
 
-    __slots__ = ("config", "includes", "overrides", "path")
+    __slots__ = ("bases", "config", "includes", "overrides", "path")
 
-    def __init__(self, config: Config, path: Path, overrides: list[str], includes: list[str] | None = None):
+    def __init__(self, config: Config, path: Path, overrides: list[str], includes: list[str] | None = None,
+                 bases: list[str] | None = None):
         self.config = config
         self.path = path
         self.overrides = overrides
         self.includes = includes or []  # the fragments laid over the file (include:)
+        self.bases = bases or []  # the configs the file extends, nearest first (extends:)
 
     def resolve(self, relative: str) -> Path:
         """Paths inside a config are relative to the config file's folder."""
