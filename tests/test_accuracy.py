@@ -10,7 +10,7 @@ from drivers.sim.backend import SimBackend
 from drivers.sim.rig import SimRig
 from pendctl.model import Plant
 from pendctl.simulate import simulate
-from tests.conftest import load
+from tests.conftest import PLAIN, load
 
 
 class ReferencePlant(Plant):
@@ -32,8 +32,11 @@ class ReferencePlant(Plant):
 
 @pytest.mark.parametrize("rate", [200.0, 1000.0])
 def test_fixed_step_within_1e4_rad_of_solve_ivp_over_5s_closed_loop(rate):
-    # stick friction off; 16-bit converters and no noise so both loops see the same numbers
-    cfg = load("plant.friction.model=none", f"controller.rate_hz={rate}", "sensors.adc_bits=16",
+    # stick friction off; 16-bit converters and no noise so both loops see the same numbers. The
+    # plain LQR controller (PLAIN): the shipped stick compensator switches on the slider's velocity
+    # and the governor on the command, which turns the integrators' 1e-15 differences into
+    # different switching instants; this test measures the integrator, under a smooth command
+    cfg = load(*PLAIN, "plant.friction.model=none", f"controller.rate_hz={rate}", "sensors.adc_bits=16",
                "valve.dac_bits=16", "rig.sensors.slider.noise=0", "rig.sensors.angle.noise=0",
                "rig.sensors.pressure_a.noise=0", "rig.sensors.pressure_b.noise=0",
                "limits.arm_hold_s=0")
