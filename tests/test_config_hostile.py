@@ -298,20 +298,42 @@ def test_every_numeric_key_has_a_physical_range():
     assert unbounded == []
 
 
+# At 20 Hz the shipped stick compensator's 20 Hz output filter is past Nyquist and would be the
+# line refused first (issue 18 made stick the default); these rows check the other rate rules, so
+# they run friction kind none. The stick rule's own line: test_the_stick_filters_must_be_below_nyquist.
+NO_STICK = "controller.friction_compensation.kind=none"
+
+
 @pytest.mark.parametrize("sets,needle", [
     (["limits.max_latency_ms=4"], "expected within [5, 250] ms at controller.rate_hz 200"),
     (["controller.rate_hz=1000", "limits.max_latency_ms=60"], "expected within [1, 50] ms"),
-    (["controller.rate_hz=20"], "limits.max_latency_ms: got 25.0, expected within [50, 250] ms"),
-    (["controller.rate_hz=20", "limits.max_latency_ms=100", "rig.max_step_s=1e-5"],
+    (["controller.rate_hz=20", NO_STICK], "limits.max_latency_ms: got 25.0, expected within [50, 250] ms"),
+    (["controller.rate_hz=20", "limits.max_latency_ms=100", "rig.max_step_s=1e-5", NO_STICK],
      "rig.max_step_s: got 1e-05, expected >= 5e-05 s"),
     (["limits.max_corrupt_frames=51"], "limits.max_corrupt_frames: got 51"),
-    (["controller.rate_hz=20", "limits.max_latency_ms=100", "limits.max_corrupt_frames=6"],
+    (["controller.rate_hz=20", "limits.max_latency_ms=100", "limits.max_corrupt_frames=6", NO_STICK],
      "limits.max_corrupt_frames: got 6, expected at most 5"),
     (["rig.initial_slider=0.3"], "rig.initial_slider: got 0.3"),
 ])
 def test_rate_dependent_bounds(sets, needle):
     line = refused(CONFIG, *sets)
     assert needle in line, line
+
+
+def test_the_stick_filters_must_be_below_nyquist():
+    """The shipped stick compensator at a low rate: its own rule gives one line, in the loader and
+    in check-config; the same rate with kind none passes that rule."""
+    low = ("controller.rate_hz=20", "limits.max_latency_ms=100")
+    line = refused(CONFIG, *low)
+    assert "controller.friction_compensation.stick.output_cutoff_hz: got 20.0, expected below half " \
+           "rate_hz (10 Hz)" in line, line
+    line = refused(CONFIG, *low, "controller.friction_compensation.stick.output_cutoff_hz=5",
+                   "controller.friction_compensation.stick.rate_cutoff_hz=12")
+    assert "controller.friction_compensation.stick.rate_cutoff_hz: got 12.0, expected below half" in line
+    one_line_exit_2(check(CONFIG, *low), "controller.friction_compensation.stick.output_cutoff_hz: got 20.0",
+                    "expected below half rate_hz (10 Hz)")
+    load_config(CONFIG, [*low, NO_STICK])
+    load_config(CONFIG, [*low, "controller.friction_compensation.stick.output_cutoff_hz=5"])
 
 
 def test_hil_latency_of_150_ms_at_200_hz_stays_valid():
@@ -487,7 +509,8 @@ def test_simulate_runs_the_same_design_checks():
                 "--set", "controller.lqr.Q=[0,0,0,0,0]")
     one_line_exit_2(r, "the controller design failed", "controller.lqr.{Q, input_max}")
     r = pendctl("simulate", "--config", str(CONFIG), "--duration", "0.5", "--set", "controller.rate_hz=20",
-                "--set", "limits.max_latency_ms=100", "--set", "plant.friction.stiffness=1e9")
+                "--set", "limits.max_latency_ms=100", "--set", "plant.friction.stiffness=1e9",
+                "--set", NO_STICK)  # the sub-step rule, not the stick filter's (refused first at 20 Hz)
     one_line_exit_2(r, "integration sub-steps")
 
 
