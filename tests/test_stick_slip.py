@@ -17,26 +17,30 @@ from pendctl.design import design
 from pendctl.design.stick_slip import stuck_phase
 from pendctl.model import PlantParams
 from pendctl.simulate import simulate
-from tests.conftest import CONFIG, ROOT, load
+from tests.conftest import CONFIG, PLAIN, ROOT, load
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_stick_slip import measured_deg, predicted_deg
-
 
 # Measured ratios (benchmarks/bench_stick_slip.py: measured / predicted, seed 1, both signs,
 # 30 s): plain LQR 1.03-1.04 at 2/5/10 N; two other weightings 0.94-0.97; the filtered
 # derivative 1.05/0.99 at 2/5 N (at 10 N it falls: 4.1 deg predicted, past what design
 # vouches for); the pneumatic drive 1.13/0.98/0.80 (its valve's gain grows with the command, the
 # catalogue's flow curve; 1.34/1.30/1.25 on the earlier fine-metering edge); kind stick
-# 1.07/0.80/0.74 (no pull-back)
+# 1.07/0.80/0.74 (no pull-back). Every row on the pre-issue-18 controller (PLAIN: kind none, no
+# governor) with its own change on top: the prediction is of the plain LQR loop (kind stick: the
+# boosted one), and the governor is not in it
+NO_GOV = "controller.governor.enabled=false"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sets,fcs,lo,hi", [
-    ([], (2.0, 5.0, 10.0), 0.97, 1.08),
-    (["estimator.kind=filtered_derivative"], (2.0, 5.0), 0.95, 1.10),
-    (["controller.lqr.input_max=0.6"], (2.0, 5.0, 10.0), 0.90, 1.05),
-    (["controller.lqr.state_max=[0.08,0.4,0.008,1.2,1.6e5]"], (2.0, 5.0, 10.0), 0.90, 1.05),
-    (["rig.drive=pneumatic"], (2.0, 5.0, 10.0), 0.75, 1.20),
-    (["controller.friction_compensation.kind=stick"], (2.0, 5.0, 10.0), 0.68, 1.12),
+    ([*PLAIN], (2.0, 5.0, 10.0), 0.97, 1.08),
+    ([*PLAIN, "estimator.kind=filtered_derivative"], (2.0, 5.0), 0.95, 1.10),
+    ([*PLAIN, "controller.lqr.input_max=0.6"], (2.0, 5.0, 10.0), 0.90, 1.05),
+    ([*PLAIN, "controller.lqr.state_max=[0.08,0.4,0.008,1.2,1.6e5]"], (2.0, 5.0, 10.0), 0.90, 1.05),
+    ([*PLAIN, "rig.drive=pneumatic"], (2.0, 5.0, 10.0), 0.75, 1.20),
+    ([NO_GOV, "controller.friction_compensation.kind=stick"], (2.0, 5.0, 10.0), 0.68, 1.12),
 ], ids=["plain", "filtered-derivative", "input_max-0.6", "angle-weight-x2", "pneumatic", "stick"])
 def test_the_prediction_is_the_residual_the_rig_shows(sets, fcs, lo, hi):
     for fc in fcs:
@@ -53,8 +57,9 @@ HELD = ["rig.friction.coulomb=1000.0", "rig.friction.static=1000.0", "rig.fricti
 # Measured force per degree of e on the held rig, over |e| 0.3-3 deg, against the prediction:
 # plain 11.76-12.39 (12.24), stick 16.67-17.42 (17.18), filtered derivative 3.45-3.87 (3.65),
 # input_max 0.6 7.11-7.48 (7.33)
-@pytest.mark.parametrize("sets", [[], ["controller.friction_compensation.kind=stick"],
-                                  ["estimator.kind=filtered_derivative"], ["controller.lqr.input_max=0.6"]],
+@pytest.mark.parametrize("sets", [[*PLAIN], [NO_GOV, "controller.friction_compensation.kind=stick"],
+                                  [*PLAIN, "estimator.kind=filtered_derivative"],
+                                  [*PLAIN, "controller.lqr.input_max=0.6"]],
                          ids=["plain", "stick", "filtered-derivative", "input_max-0.6"])
 def test_on_a_held_slider_the_loop_builds_the_predicted_force_per_degree(sets):
     """The prediction's core, checked apart from any limit cycle: the nonlinear rig with its
@@ -77,16 +82,18 @@ def test_on_a_held_slider_the_loop_builds_the_predicted_force_per_degree(sets):
 
 
 def test_the_cycle_scales_with_the_breakaway_and_shrinks_with_the_angle_gain():
-    cfg = load()
+    """On plain LQR (PLAIN; the shipped stick kind since issue 18 is the boosted case below)."""
+    cfg = load(*PLAIN)
     base = stuck_phase(cfg, design(cfg))
-    doubled = load("plant.friction.static=9.0")
+    assert base.boost == 0.0
+    doubled = load(*PLAIN, "plant.friction.static=9.0")
     d = stuck_phase(doubled, design(doubled))
     assert d.divergence_per_newton == pytest.approx(base.divergence_per_newton, rel=1e-9)
     assert d.limit_cycle_rad == pytest.approx(2 * base.limit_cycle_rad, rel=1e-9)
     k = [float(x) for x in design(cfg).K.ravel()]
-    stiffer = load(f"controller.gain=[{k[0]},{k[1]},{2 * k[2]},{2 * k[3]},{k[4]}]")
+    stiffer = load(*PLAIN, f"controller.gain=[{k[0]},{k[1]},{2 * k[2]},{2 * k[3]},{k[4]}]")
     assert stuck_phase(stiffer, design(stiffer)).divergence_per_newton < 0.8 * base.divergence_per_newton
-    boosted = load("controller.friction_compensation.kind=stick")
+    boosted = load(*PLAIN, "controller.friction_compensation.kind=stick")
     b = stuck_phase(boosted, design(boosted))
     assert b.boost == 1.0 and b.divergence_per_newton < 0.8 * base.divergence_per_newton
 
@@ -120,12 +127,13 @@ def _design(*sets: str, json_out: bool = False) -> subprocess.CompletedProcess:
 
 
 def test_pendctl_design_prints_and_serialises_the_prediction():
-    r = _design("plant.friction.static=6.0", json_out=True)
+    """Plain LQR's prediction (PLAIN: the shipped stick kind adds its boost, stick_boost 1)."""
+    r = _design(*PLAIN, "plant.friction.static=6.0", json_out=True)
     assert r.returncode == 0, r.stderr
     j = json.loads(r.stdout)["stick_slip"]
     assert j["breakaway_n"] == 6.0 and j["stick_boost"] == 0.0
     assert j["limit_cycle_deg"] == pytest.approx(6.0 * j["divergence_deg_per_newton"], rel=1e-9)
-    text = _design("plant.friction.static=6.0")
+    text = _design(*PLAIN, "plant.friction.static=6.0")
     assert text.returncode == 0, text.stderr
     line = next(x for x in text.stdout.splitlines() if "-> a limit cycle of about" in x)
     assert f"plant.friction.static 6 N -> a limit cycle of about {j['limit_cycle_deg']:.2f} deg" in line
