@@ -133,7 +133,12 @@ def test_the_large_signal_bound_is_the_tightest_of_region_output_limit_and_rails
     assert (cw["max_valve_swings"], cw["valve_swing_window_s"]) == (cfg.limits.max_valve_swings,
                                                                     cfg.limits.valve_swing_window_s)
     assert (cw["low_v"], cw["high_v"]) == pytest.approx((0.5, 9.5))
-    tight = load("rig.drive=pneumatic", "controller.output_limit=0.5")
+    # the catalogue flow curve's region (issue 18's pneumatic model): within 2x the null's gain
+    # to 0.20 V only, so a 0.5 V output_limit no longer binds; 0.15 V does
+    assert ls["bound_v"] == pytest.approx(0.201, abs=0.005)
+    wide = load("rig.drive=pneumatic", "controller.output_limit=0.5")
+    assert tr.large_signal(wide, model, RAIL_BAND)["bound"] == "the valve's flow-gain region"
+    tight = load("rig.drive=pneumatic", "controller.output_limit=0.15")
     assert tr.large_signal(tight, model, RAIL_BAND)["bound"] == "controller.output_limit"
     first = load("rig.delay_s=0.01")
     ls = tr.large_signal(first, tr.truth_model(first), RAIL_BAND)
