@@ -27,7 +27,7 @@ from pendctl.control.cycle import ControlCycle
 from pendctl.errors import ConfigError
 from pendctl.model import PlantParams, PneumaticParams, PneumaticPlant
 from pendctl.simulate import simulate
-from tests.conftest import CONFIG, ROOT, load
+from tests.conftest import CONFIG, PLAIN, ROOT, load
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from mismatch_table import cases, run_case
@@ -210,9 +210,12 @@ def test_calibrate_recovers_an_unzeroed_pot_and_then_the_loop_balances(tmp_path,
     # uncalibrated, the controller balances a pendulum it believes upright at 0.015 rad: the
     # truth must be upright (or the slider accelerates for ever), so the loop settles where the
     # gain's slider term cancels that angle, q1 = -K_q2 / K_q1 * 0.015 rad (about 0.1 m here)
-    blind_cycle = ControlCycle(lc.config)
+    # (plain LQR, PLAIN: the formula is the linear feedback's; the shipped stick kind raises the
+    # angle gain while the slider is stuck, which moves that equilibrium, 0.137 m here)
+    blind_cfg = load_config(CONFIG, [*sets, *PLAIN]).config
+    blind_cycle = ControlCycle(blind_cfg)
     k = blind_cycle.report.K.ravel()
-    blind = simulate(lc.config, 12.0, FLICK, cycle=blind_cycle)
+    blind = simulate(blind_cfg, 12.0, FLICK, cycle=blind_cycle)
     t = blind.column("t_s")
     off = blind.column("slider_m")[t > 8.0].mean()
     wrong = UNZEROED_V * lc.config.sensors.angle.scale
