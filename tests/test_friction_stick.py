@@ -21,7 +21,7 @@ from pendctl.config import load_config
 from pendctl.config.controller import StickCompensationConfig
 from pendctl.control.cycle import ControlCycle
 from pendctl.control.friction import StickSwitch
-from tests.conftest import CONFIG, ROOT
+from tests.conftest import CONFIG, PLAIN, ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_sim import (
@@ -144,11 +144,17 @@ def test_the_cycle_builds_it_from_the_design_gain():
 
 
 # ---------------------------------------------------------------------- closed loop
-# the goal rows and what each row achieves: tests/test_friction_comp.py, beside plain LQR's
+# the goal rows and what each row achieves: tests/test_friction_comp.py, beside plain LQR's.
+# These study the kind's own effect against plain LQR (PLAIN), so kind stick runs without issue
+# 18's chatter governor (NO_GOV); the shipped stick + governor: the flick test below and
+# test_friction_comp.test_shipped_goal_row
+NO_GOV = "controller.governor.enabled=false"
+
+
 @functools.cache
 def _goal(fc: float, dw: float, drive: str, after_s: float = 60.0):
-    return goal_case([*friction_sets(fc), f"rig.drive={drive}", *kind_sets("stick")], dw=dw, seed=1,
-                     after_s=after_s)
+    return goal_case([*friction_sets(fc), f"rig.drive={drive}", NO_GOV, *kind_sets("stick")], dw=dw,
+                     seed=1, after_s=after_s)
 
 
 @pytest.mark.slow
@@ -160,7 +166,7 @@ def test_at_2_n_it_meets_the_goal_where_plain_lqr_does_not(dw):
     README), so that row is held to what it achieves in tests/test_friction_comp.py."""
     o = _goal(2.0, dw, "pneumatic")
     assert o.meets() and o.residual_deg < 0.18, o
-    plain = goal_case([*friction_sets(2.0), "rig.drive=pneumatic"], dw=dw, seed=1, after_s=60.0)
+    plain = goal_case([*friction_sets(2.0), "rig.drive=pneumatic", *PLAIN], dw=dw, seed=1, after_s=60.0)
     # 0.275 deg on the catalogue-curve drive (0.32-0.36 on the earlier fine-metering edge)
     assert not plain.meets() and plain.residual_deg > 0.25, plain
 
@@ -168,8 +174,8 @@ def test_at_2_n_it_meets_the_goal_where_plain_lqr_does_not(dw):
 @pytest.mark.slow
 @pytest.mark.parametrize("drive", ["first_order", "pneumatic"])
 def test_it_cuts_plain_lqrs_limit_cycle_by_a_quarter_or_more_at_10_n_on_both_drives(drive):
-    plain = worst([goal_case([*friction_sets(10.0), f"rig.drive={drive}"], dw=dw, seed=1, after_s=20.0)
-                   for dw in (0.5, -0.5)])
+    plain = worst([goal_case([*friction_sets(10.0), f"rig.drive={drive}", *PLAIN], dw=dw, seed=1,
+                             after_s=20.0) for dw in (0.5, -0.5)])
     stick = worst([_goal(10.0, dw, drive, 20.0) for dw in (0.5, -0.5)])
     assert stick.residual_deg < 0.75 * plain.residual_deg, (stick, plain)
 
@@ -180,8 +186,9 @@ def test_on_the_mismatched_rigs_a_smaller_cycle_and_a_valve_under_the_goal(label
     """K +-30 %, tau x2, 10 ms delay at the design's 3 N: the residual below plain LQR's on every
     rig; the valve up to 0.05 V louder there (bench: 0.33 against 0.28 V at 10 ms), all under
     the goal's 0.5 V."""
-    plain = worst([goal_case(rig, dw=dw, seed=1, after_s=10.0) for dw in (0.5, -0.5)])
-    stick = worst([goal_case([*rig, *kind_sets("stick")], dw=dw, seed=1, after_s=10.0) for dw in (0.5, -0.5)])
+    plain = worst([goal_case([*rig, *PLAIN], dw=dw, seed=1, after_s=10.0) for dw in (0.5, -0.5)])
+    stick = worst([goal_case([*rig, NO_GOV, *kind_sets("stick")], dw=dw, seed=1, after_s=10.0)
+                   for dw in (0.5, -0.5)])
     assert stick.trip is None
     assert stick.residual_deg < 0.9 * plain.residual_deg, (label, stick, plain)
     assert stick.valve_std_v <= min(VALVE_STD_V, plain.valve_std_v + 0.06), (label, stick, plain)
@@ -191,6 +198,7 @@ def test_on_the_mismatched_rigs_a_smaller_cycle_and_a_valve_under_the_goal(label
 @pytest.mark.parametrize("fc", [0.0, 5.0, 10.0])
 @pytest.mark.parametrize("dw", [1.0, -1.0])
 def test_a_1_rad_s_flick_is_recovered_inside_the_stroke(fc, dw):
+    """With the governor (kind stick as shipped, issue 18): a flick's recovery is not chatter."""
     o = goal_case([*friction_sets(fc), *kind_sets("stick")], dw=dw, seed=1, after_s=10.0)
     assert o.trip is None
     assert o.max_slider_m < 0.75 * load_config(CONFIG).config.limits.stroke, o
