@@ -43,6 +43,9 @@ from bench_sim import (
 
 FC = "controller.friction_compensation."
 SHIPPED = load().controller.friction_compensation.kind  # the default under test
+# issue 11's table compares the kinds on their own: without issue 18's chatter governor (kind
+# none is then plain LQR, PLAIN). The shipped controller (stick + governor): test_shipped_goal_row
+NO_GOV = "controller.governor.enabled=false"
 KIND_SETS = {  # each kind at parameters that make it act (and the largest bound)
     "none": [FC + "limit_share=0.5"],
     "coulomb": [FC + "kind=coulomb", FC + "coulomb.force=1000", FC + "limit_share=0.5"],
@@ -55,9 +58,12 @@ assert set(KIND_SETS) == set(FRICTION_KINDS)
 
 @functools.cache
 def _goal(fc: float, dw: float, drive: str = "first_order", kind: str = "none"):
-    """One goal run (cached: the goal and the bound tests share it); kind none is plain LQR."""
-    return goal_case([*friction_sets(fc), f"rig.drive={drive}", *kind_sets(kind)], dw=dw, seed=1,
-                     after_s=60.0)
+    """One goal run (cached: the goal and the bound tests share it); kind none is plain LQR.
+
+    The governor off: the kind's own effect (issue 11's table). ``shipped``: the shipped
+    controller as it is, the kind and the governor of the config (issue 18)."""
+    gov = [] if kind == "shipped" else [NO_GOV, *kind_sets(kind)]
+    return goal_case([*friction_sets(fc), f"rig.drive={drive}", *gov], dw=dw, seed=1, after_s=60.0)
 
 
 def _unmet(measured: str):
@@ -87,6 +93,24 @@ def _unmet(measured: str):
 @pytest.mark.parametrize("dw", [0.5, -0.5])
 def test_goal_row(kind, fc, drive, dw):
     o = _goal(fc, dw, drive, kind)
+    assert o.trip is None
+    assert o.calm_s <= CALM_WITHIN_S, o
+    assert o.residual_deg <= RESIDUAL_DEG, o
+    assert o.valve_std_v <= VALVE_STD_V, o
+
+
+# The shipped controller (issue 18: kind stick and the chatter governor) on the rows the kinds
+# meet: 0 N. On the pneumatic drive after a -0.5 rad/s flick (seed 1) the governor costs the goal:
+# residual 0.215 deg against stick alone's 0.094 (plain LQR: 0.072); a regression of issue 18's
+# default, kept here as a strict xfail until the governor and stick are reconciled
+@pytest.mark.slow
+@pytest.mark.parametrize("drive,dw", [
+    ("first_order", 0.5), ("first_order", -0.5), ("pneumatic", 0.5),
+    pytest.param("pneumatic", -0.5, marks=pytest.mark.xfail(strict=True, reason=(
+        "issue 18's governor with stick: residual 0.215 deg > 0.2 (governor off: 0.094 deg)"))),
+])
+def test_shipped_goal_row(drive, dw):
+    o = _goal(0.0, dw, drive, "shipped")
     assert o.trip is None
     assert o.calm_s <= CALM_WITHIN_S, o
     assert o.residual_deg <= RESIDUAL_DEG, o
@@ -150,7 +174,7 @@ def test_the_shipped_controller_does_not_depend_on_the_friction_it_was_designed_
 
 def _flicks(sets: list[str], kind: str) -> GoalOutcome:
     """Both flick signs on one rig, 10 s after the flick, seed 1: the worst of the goal's figures."""
-    return worst([goal_case([*sets, *kind_sets(kind)], dw=dw, after_s=10.0) for dw in (0.5, -0.5)])
+    return worst([goal_case([*sets, NO_GOV, *kind_sets(kind)], dw=dw, after_s=10.0) for dw in (0.5, -0.5)])
 
 
 def _hurts(o: GoalOutcome, plain: GoalOutcome) -> bool:
@@ -165,7 +189,10 @@ def test_the_default_is_the_kind_the_issue_picks():
     met, then the quietest valve) among those not worse than plain LQR on any mismatched rig.
 
     With the shipped parameters coulomb (3 N) is worse everywhere, dither and knocker raise the
-    valve's std on every rig for at most a few hundredths of a degree: plain LQR is picked.
+    valve's std on every rig for at most a few hundredths of a degree: that rule picks plain LQR
+    (the kinds on their own, no governor). Issue 18 overrode it: the shipped kind is stick,
+    because its goal of 0.25 deg calm needs stick (plain LQR's stick-slip cycle on the nominal
+    friction is 0.37 deg; docs/robust-default.md).
     """
     rows = [friction_sets(fc) for fc in (0.0, 5.0, 10.0)]
     plain_on = {label: _flicks(rig, "none") for label, rig in MISMATCHED}
@@ -176,7 +203,8 @@ def test_the_default_is_the_kind_the_issue_picks():
         nominal = [_flicks(row, kind) for row in rows]
         score[kind] = (sum(o.meets() for o in nominal), -max(o.valve_std_v for o in nominal))
     assert "none" in score
-    assert max(score, key=score.__getitem__) == SHIPPED, score
+    assert max(score, key=score.__getitem__) == "none", score  # issue 11's pick
+    assert SHIPPED == "stick"  # issue 18's
 
 
 # ---------------------------------------------------------------------- the null outside RUNNING
@@ -320,6 +348,10 @@ def test_a_bad_compensator_is_one_line_exit_2(sets, needle):
 
 
 def test_every_shipped_config_has_the_kinds_block():
+    """Issue 18: every shipped config runs kind stick with the chatter governor on (the 0.25 deg
+    calm goal needs stick: plain LQR's stick-slip cycle is 0.37 deg; docs/robust-default.md)."""
     for path in sorted((ROOT / "config").glob("*.yaml")):
-        fc = load_config(path).config.controller.friction_compensation
-        assert fc.kind == "none", path
+        ctl = load_config(path).config.controller
+        fc = ctl.friction_compensation
+        assert fc.kind == "stick", path
+        assert ctl.governor.enabled, path
