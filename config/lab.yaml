@@ -161,7 +161,7 @@ controller:
     enabled: true
     highpass_hz: 4.0     # separates oscillation (6-20 Hz) from balancing (a flick's recovery: 1-3 Hz) [Hz]
     rms_hz: 1.5          # corner of the high-passed command's mean square [Hz]
-    threshold: 0.4       # RMS of the high-passed command that contracts the bound [V] (calm: ~0.2 V)
+    threshold: 0.5       # RMS of the high-passed command that contracts the bound [V] (calm: ~0.2 V)
     floor: 1.0           # the narrowest bound [V from the null]: what holds the pendulum with delay
     contract_rate: 6.0   # while oscillating the bound falls as exp(-contract_rate t) [1/s]
     recover_rate: 0.3    # while quiet it widens at this rate [V/s], to no bound past its ceiling

@@ -88,7 +88,7 @@ def test_quiet_widens_the_bound_at_recover_rate_then_lets_it_go():
 
 def test_slow_balancing_never_contracts_it():
     """A sustained 1.5 V swing at 1 Hz is balancing, not chatter (the 4 Hz high-pass passes 0.24 of
-    it: 0.26 V RMS, under the 0.4 V threshold with the mean square's ripple)."""
+    it: 0.26 V RMS, under the 0.5 V threshold with the mean square's ripple)."""
     g = make()
     assert all(b == math.inf for b in run(g, 1.5, 1.0, 5.0))
     g2 = make()
@@ -216,7 +216,7 @@ def test_design_names_the_governor_among_the_large_signal_limits():
     from pendctl.design.truth import large_signal
 
     on = large_signal(load_config(CONFIG, ["rig.delay_s=0.01"]).config, None, RAIL_BAND)
-    assert on["governor"] == {"floor_v": 1.0, "threshold_v": 0.4, "highpass_hz": 4.0}
+    assert on["governor"] == {"floor_v": 1.0, "threshold_v": 0.5, "highpass_hz": 4.0}
     off = large_signal(load_config(CONFIG, ["rig.delay_s=0.01", "controller.governor.enabled=false"]).config,
                        None, RAIL_BAND)
     assert off["governor"] is None

@@ -225,21 +225,20 @@ def test_fig5_long_pendulum_with_the_short_controller_rings_but_holds():
     assert s["settle_s"] is not None and s["settle_s"] > 2 * settle_short
 
 
-def test_fig5_with_the_shipped_controller_holds_the_flick_with_the_ring_damped():
-    """The shipped controller on the same run. The flick's step in the feedback's command has
-    content above the governor's 4 Hz high-pass, so the bound contracts in the period after it
-    (5.005 s) and reaches the 1 V floor 0.54 s later; the 2-3 Hz ring is then damped (23 % of
-    the angle's variance in 1.5-3.5 Hz against 71 % on the plain LQR), the peak is 9.0 deg, and
-    the slider reaches 202 mm. It holds and calms after 2.76 s, still more than twice the short
-    pendulum's 1.11 s. (It cannot show Fig. 5's > 10 deg: 1.2 rad/s runs the slider into the
-    stroke limit, as on the plain LQR.)"""
+def test_fig5_with_the_shipped_controller_rings_as_the_plain_lqr_does_and_holds():
+    """The shipped controller on the same run. The 2-3 Hz ring is as slow as a flick's recovery:
+    it does not reverse the high-passed command 4 times in 0.3 s, so the governor leaves it alone
+    (an earlier governor that contracted on the flick's step damped it, at the cost of the
+    largest flicks on the short pendulum). Measured: peak 10.1 deg, slider 198 mm, 67 % of the
+    angle's variance in 1.5-3.5 Hz (71 % on the plain LQR), calm after 2.47 s against the short
+    pendulum's 1.11 s: Fig. 5's ring and its > 10 deg, with the stick compensator on."""
     wide = "limits.stroke=0.23"
     cycle = ControlCycle(load(wide))
     r = simulate(load(wide, path=LONG_CONFIG), 25.0, [(5.0, FIG5_FLICK)], cycle=cycle)
     s = r.summary()
     assert not s["fell"], s["trip"]
-    assert 8.0 < s["max_angle_deg"] < 10.0 and s["max_slider_m"] < 0.215, s
-    assert _band_share(r, 5.5, 8.5, (1.5, 3.5)) < 0.35
+    assert 9.0 < s["max_angle_deg"] < 11.5 and s["max_slider_m"] < 0.215, s
+    assert _band_share(r, 5.5, 8.5, (1.5, 3.5)) > 0.5
     short = simulate(load(wide), 25.0, [(5.0, FIG5_FLICK)], cycle=ControlCycle(load(wide))).summary()
     assert s["settle_s"] is not None and s["settle_s"] > 2 * short["settle_s"]
 

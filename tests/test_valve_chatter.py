@@ -264,14 +264,15 @@ BATCH_GRID = ["rig.delay_s=0.03:0.045:4", "rig.K=x0.9:1.3:2"]
 @pytest.mark.parametrize("dw", [0.5, -0.5, 1.0])
 def test_the_shipped_controller_holds_the_pneumatic_rig_with_5_ms_of_delay(dw):
     """The rig the plain loop chatters on within 0.15 s of the flick (above): the shipped
-    controller holds it with the valve off both rails (measured: |angle| <= 2.7 deg, 0.2-0.6
-    deg in the last second, valve std 0.9 V: the governor's 1 V floor)."""
+    controller holds it with the valve off both rails (measured: |angle| <= 2.7 deg, 0.27-1.12
+    deg in the last second, the residual cycle docs/robust-default.md describes; valve std
+    0.7-0.9 V from 4 s: the governor's 1 V floor)."""
     r = _run(["rig.drive=pneumatic", "rig.delay_s=0.005"], 6.0, dw)
     assert r.trip is None, r.trip
     assert swings_of(r.column("valve_v")) == 0
     angle = np.abs(r.column("angle_rad"))
     assert angle.max() < math.radians(4.0)
-    assert angle[r.column("t_s") >= 5.0].max() < math.radians(1.0)
+    assert angle[r.column("t_s") >= 5.0].max() < math.radians(1.5)
 
 
 def _case_sets(coords: tuple[float, float]) -> list[str]:
@@ -284,21 +285,22 @@ def _case_sets(coords: tuple[float, float]) -> list[str]:
     (["rig.delay_s=0.035"], (2.0, -0.5)),
     *[(_case_sets((d, k)), (1.0, 0.5)) for d in np.linspace(0.03, 0.045, 4) for k in (0.9, 1.3)],
 ])
-def test_the_shipped_controller_past_its_delay_margin_never_chatters_and_a_fall_ends_at_null(sets, flick):
+def test_the_shipped_controller_past_its_delay_margin_holds_or_ends_at_the_null(sets, flick):
     """The first-order rigs the plain loop chatters on (above, and the batch grid): 30-45 ms of
     delay, past the design's 24 ms delay margin, where no linear controller of this crossover
-    holds for sure. The governor keeps the valve off the rails (at most one swing: a flick's
-    recovery may reach both), so valve_chatter never trips; the pendulum swings 1-3 deg and holds
-    (measured: every grid case, and +0.5 rad/s at 35 ms), or falls onto the angle trip (-0.5
-    rad/s at 35 ms, at 2.84 s), and then the valve sits at the null."""
+    holds for sure. There the loop oscillates at 3-4 Hz, as slowly as a flick's recovery: the
+    governor, which contracts only on 4 reversals in 0.3 s (a step or a recovery is not chatter),
+    leaves it alone, and the supervisor ends it as it ends the plain loop's: valve_chatter (or a
+    fall onto the angle or stroke trip), and the valve at the null from that cycle on. A run
+    that holds has not fallen. (An earlier governor that contracted on any content above 4 Hz kept
+    these valves off the rails, but it contracted on every flick's step too and cost the short
+    pendulum its largest flicks: docs/robust-default.md.)"""
     r = simulate(load_config(CONFIG, sets).config, 3.5 if flick[0] == 1.0 else 4.0, [flick])
     t, v = r.column("t_s"), r.column("valve_v")
     if r.trip is None:
-        assert swings_of(v) <= 1
         assert not r.summary()["fell"]
         return
-    assert r.trip["reason"] in ("angle", "stroke"), r.trip  # a fall, not a chatter
+    assert r.trip["reason"] in ("valve_chatter", "angle", "stroke"), r.trip
     after = t >= r.trip["t_s"]
-    assert swings_of(v[~after]) <= 1
     null = ControlCycle(load_config(CONFIG).config).valve.null
     assert after.any() and np.all(v[after] == null)

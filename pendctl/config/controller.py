@@ -266,7 +266,7 @@ class GovernorConfig(Section):
     rms_hz: Annotated[float, between(0.1, 20.0)] = 1.5
     # RMS of the high-passed command above which the bound contracts [V], (0, 5]: a calm loop's
     # valve noise is ~0.2 V RMS, a limit cycle's 1-3 V
-    threshold: Annotated[float, between(0.0, 5.0, lo_open=True)] = 0.4
+    threshold: Annotated[float, between(0.0, 5.0, lo_open=True)] = 0.5
     # the narrowest bound [V from the null], (0, 5]: what the pendulum needs to stay up with delay
     floor: Annotated[float, between(0.0, 5.0, lo_open=True)] = 1.0
     # contraction while oscillating [1/s], (0, 100]: the bound falls as exp(-contract_rate t)
