@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -68,3 +71,70 @@ def json_line_request(path: str, msg: dict, timeout: float = 10.0) -> dict:
     out = json.loads(buf)
     assert out.get("ok"), out
     return out
+
+
+# ---------------------------------------------------------------------------- tiers and workers
+# README's test command runs the suite on pytest-xdist workers. A test marked ``serial`` (the
+# real-time HIL tests: their asserts bound wall-clock time, a daemon's trip or a watchdog's
+# null, and a second CPU-bound worker beside them is a load they were not measured under)
+# runs alone: it takes an exclusive lock every other test takes shared, so while it runs the
+# other workers wait between two tests. A turnstile (the gate) keeps the shared takers from
+# starving it. Without xdist (plain `pytest`, the mutation runs) nothing is locked.
+def _lock(path: Path, mode: int):
+    import fcntl
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    fcntl.flock(fd, mode)
+    return fd
+
+
+def _unlock(fd: int) -> None:
+    import fcntl
+
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    import fcntl
+
+    run = getattr(item.config, "workerinput", {}).get("testrunuid")
+    if run is None:  # not an xdist worker
+        yield
+        return
+    base = Path(tempfile.gettempdir()) / f"pendctl-pytest-{run}"
+    gate = _lock(base.with_suffix(".gate"), fcntl.LOCK_EX)
+    if item.get_closest_marker("serial"):
+        cores = _lock(base.with_suffix(".cores"), fcntl.LOCK_EX)  # alone: the gate stays shut
+        try:
+            yield
+        finally:
+            _unlock(cores)
+            _unlock(gate)
+        return
+    cores = _lock(base.with_suffix(".cores"), fcntl.LOCK_SH)
+    _unlock(gate)
+    try:
+        yield
+    finally:
+        _unlock(cores)
+
+
+def pytest_collection_modifyitems(config, items):
+    """On workers, the ``slow`` tests first (they are the long ones): no worker is left with a
+    minute-long test while the others have finished. The order is the same on every worker
+    (xdist requires it); a plain run keeps the files' order."""
+    if hasattr(config, "workerinput"):
+        items.sort(key=lambda it: it.get_closest_marker("slow") is None)  # stable: files' order kept
+
+
+def pytest_sessionfinish(session):
+    """``PENDCTL_MODULES_LOG=FILE``: append the pendctl and drivers modules this test process
+    imported (tools/fast_tier.py checks the fast tier reaches every one)."""
+    out = os.environ.get("PENDCTL_MODULES_LOG")
+    if not out:
+        return
+    mods = sorted(m for m in sys.modules if m.split(".")[0] in ("pendctl", "drivers"))
+    with open(out, "a") as f:
+        f.write("".join(m + "\n" for m in mods))

@@ -42,6 +42,9 @@ from tests.hil import (
 STROKE = 0.2  # limits.stroke in config/hil.yaml [m]
 MAX_LATENCY_S = 0.150  # limits.max_latency_ms
 MAX_BAD = 3  # limits.max_corrupt_frames
+# the real-time tests run alone under pytest-xdist (tests/conftest.py): their bounds are wall
+# clock, measured with the machine's other core free for simdaq and the relay
+REALTIME = pytest.mark.serial
 
 
 @pytest.fixture
@@ -63,6 +66,7 @@ def valve_holds_null(sd, rec, after_row) -> None:
 
 
 # ---------------------------------------------------------------------------- 2. stroke limit
+@REALTIME
 def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     """In real time (not lock step): a person stands the pendulum up and resets while the
     valve is at its null; in lock step the rig would fall in the simulated seconds a reset takes."""
@@ -273,6 +277,7 @@ def stop_without_link(d) -> None:
     assert ev and ev[0]["reason"] == "link_lost", ev
 
 
+@REALTIME
 def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(hil):
     sd, d = hil.running(watchdog_ms=WATCHDOG_S * 1e3)
     settle()
@@ -298,6 +303,7 @@ def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(
     assert at_null(sd.truth()["valve_v"])
 
 
+@REALTIME
 def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
     relay = hil.relay()  # a null-modem cable between two ptys
     sd = hil.simdaq(link=relay.a, watchdog_ms=WATCHDOG_S * 1e3)
@@ -324,6 +330,7 @@ def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
     stop_without_link(d)
 
 
+@REALTIME
 def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
     """CI once saw simdaq die of EIO in the cable test: the cable was pulled between a request
     and its reply. Here the reply waits 3 s (--latency-ms) and the cable is pulled 1 s in:
@@ -349,6 +356,7 @@ def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
     assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.01)  # still answering
 
 
+@REALTIME
 def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
     sd, d = hil.running()
     settle()
@@ -364,6 +372,7 @@ def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
 
 
 # ---------------------------------------------------------------------------- 6. SIGKILL
+@REALTIME
 def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
     sd, d = hil.running(watchdog_ms=60000)  # a card without a watchdog, as the PCL-812PG is
     settle()
@@ -399,6 +408,7 @@ def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
 SHORT_STALL_S = 0.02  # far under the latency limit and the watchdog
 
 
+@REALTIME
 def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
     sd, d = hil.running(watchdog_ms=250)
     settle()
