@@ -463,21 +463,33 @@ def _matrix(tmp: Path) -> list[tuple[str, list[str], bool]]:
     ]
 
 
-def test_check_config_rejects_exactly_what_start_rejects(tmp_path):
+def _check_in_process(capsys, sets: list[str]) -> tuple[int, str]:
+    """`pendctl check-config` as the CLI's main() runs it, in this process: (status, stderr).
+    The subprocess path of check-config (python -m pendctl, its exit status, its stderr) is
+    tested in tests/test_config_errors.py; here the 18 cases' 18 interpreter start-ups were
+    half of this test's time."""
+    from pendctl.cli.main import main
+
+    capsys.readouterr()
+    status = main(["check-config", "--config", str(CONFIG), *(a for s in sets for a in ("--set", s))])
+    return status, capsys.readouterr().err
+
+
+def test_check_config_rejects_exactly_what_start_rejects(tmp_path, capsys):
     base = [f"daemon.socket={tmp_path / 'd.sock'}", f"daemon.flight_recorder_dir={tmp_path}",
             "daemon.realtime.enabled=false", "backend.kind=sim", "backend.sim.mode=realtime"]
     disagree = []
     for name, sets, ok in _matrix(tmp_path):
         keys = {s.split("=", 1)[0] for s in sets}
         all_sets = [b for b in base if b.split("=", 1)[0] not in keys] + sets
-        c = check(CONFIG, *all_sets, timeout=30)
+        c_rc, c_err = _check_in_process(capsys, all_sets)
         rc, line = _start_outcome(tmp_path, all_sets)
-        c_line = c.stderr.strip()
+        c_line = c_err.strip()
         if ok:
-            if not (c.returncode == 0 and rc in (0, 128 + signal.SIGTERM)):
-                disagree.append((name, c.returncode, c_line, rc, line))
-        elif not (c.returncode == 2 and rc == 2 and c_line == line and "\n" not in c_line):
-            disagree.append((name, c.returncode, c_line, rc, line))
+            if not (c_rc == 0 and rc in (0, 128 + signal.SIGTERM)):
+                disagree.append((name, c_rc, c_line, rc, line))
+        elif not (c_rc == 2 and rc == 2 and c_line == line and "\n" not in c_line):
+            disagree.append((name, c_rc, c_line, rc, line))
     assert disagree == []
     assert (tmp_path / "new").is_dir()  # start made the recorder's folder; check-config did not
 
