@@ -17,6 +17,7 @@ def pendctl(*args: str) -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_simulate_writes_csv_plot_and_json(tmp_path):
     out, png = tmp_path / "run.csv", tmp_path / "run.png"
     r = pendctl("simulate", "--config", str(CONFIG), "--duration", "8", "--flick", "2:0.5",

@@ -349,6 +349,7 @@ def test_the_stroke_limit_against_the_calibrated_zero(tmp_path):
 
 
 # ---------------------------------------------------------------------- 6. the daemon's paths
+@pytest.mark.slow
 def test_socket_paths(tmp_path):
     long_dir = tmp_path / ("d" * (107 - len(str(tmp_path))))
     long_dir.mkdir()
@@ -379,6 +380,7 @@ def test_the_default_runtime_folder_may_be_missing():
     assert not os.path.isdir("/run/pendctl") or pf.socket_note != "/run/pendctl will be created"
 
 
+@pytest.mark.slow
 def test_recorder_folders(tmp_path):
     (tmp_path / "file").write_text("")
     cases = [
@@ -475,6 +477,7 @@ def _check_in_process(capsys, sets: list[str]) -> tuple[int, str]:
     return status, capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_check_config_rejects_exactly_what_start_rejects(tmp_path, capsys):
     base = [f"daemon.socket={tmp_path / 'd.sock'}", f"daemon.flight_recorder_dir={tmp_path}",
             "daemon.realtime.enabled=false", "backend.kind=sim", "backend.sim.mode=realtime"]

@@ -186,6 +186,7 @@ def _fsize_limit() -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (16 * 1024, 16 * 1024))
 
 
+@pytest.mark.slow
 def test_file_size_limit_still_gives_the_trip_event_and_holds_fault(tmp_path):
     """RLIMIT_FSIZE in the child (the boundary any user can set): the write fails with EFBIG."""
     with DaemonProc(tmp_path, *FALL, *RELAXED, preexec_fn=_fsize_limit) as d:
@@ -285,6 +286,7 @@ def test_a_killed_daemons_leftovers_do_not_block_a_new_start(tmp_path):
     assert not os.path.exists(d2.sock + ".lock")
 
 
+@pytest.mark.slow
 def test_two_daemons_on_one_serial_bridge_the_second_refuses(tmp_path, simdaq_thread):
     pty = simdaq_thread[2]
     # simdaq runs in this test's process on a 2-core VM, with the second daemon starting beside
@@ -309,6 +311,7 @@ def test_two_daemons_on_one_serial_bridge_the_second_refuses(tmp_path, simdaq_th
         assert d1.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_two_daemons_on_one_devport_card_the_second_refuses(tmp_path):
     port = tmp_path / "port"  # a regular file standing in for /dev/port
     port.write_bytes(bytes(4096))
@@ -415,6 +418,7 @@ def test_a_missing_field_is_named(shared, cmd):
     assert reply["error"].startswith(f"{cmd}: {key}: missing"), reply
 
 
+@pytest.mark.slow
 def test_an_idle_connection_is_closed_with_a_reason(shared):
     t0 = time.monotonic()
     lines = raw_exchange(shared.sock, b"", timeout=IDLE_S + 10)
@@ -423,6 +427,7 @@ def test_an_idle_connection_is_closed_with_a_reason(shared):
     assert len(lines) == 1 and "no request within" in json.loads(lines[0])["error"], lines
 
 
+@pytest.mark.slow
 def test_a_record_client_that_stops_reading_is_dropped(shared):
     before = shared.status()["socket"]
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -477,6 +482,7 @@ class Crowd:
             s.close()
 
 
+@pytest.mark.slow
 def test_sixteen_idle_connections_do_not_lock_out_status_reset_or_stop(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -496,6 +502,7 @@ def test_sixteen_idle_connections_do_not_lock_out_status_reset_or_stop(tmp_path)
     stopped_once_at_null(d, "pendctl stop")
 
 
+@pytest.mark.slow
 def test_a_full_house_says_too_many_clients_and_stop_falls_back_to_sigterm(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -600,6 +607,7 @@ def test_sustained_overruns_trip_and_reset_is_refused_while_they_last(tmp_path):
 
 
 # ============================================================================ 6. operator's view
+@pytest.mark.slow
 def test_fault_shows_live_sensors_and_the_capture_window(tmp_path):
     from pendctl.cli.daemon import format_status
     from pendctl.daemon.monitor import format_line
@@ -633,6 +641,7 @@ def test_fault_shows_live_sensors_and_the_capture_window(tmp_path):
         assert d.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_a_pendulum_lying_past_the_sensor_range_is_not_armable_not_a_fault(tmp_path):
     with DaemonProc(tmp_path, "rig.angle_stop=1.5", "rig.initial_angle=1.4", *RELAXED) as d:
         d.wait_socket()
@@ -652,6 +661,7 @@ def test_a_pendulum_lying_past_the_sensor_range_is_not_armable_not_a_fault(tmp_p
         assert d.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_reset_is_refused_while_the_link_is_silent(tmp_path, simdaq_thread):
     _, sd, pty = simdaq_thread
     bridge = ("backend.kind=pcl812", "backend.pcl812.transport=serial", f"backend.pcl812.device={pty}")
@@ -713,6 +723,7 @@ def test_a_missing_serial_device_is_the_only_line(tmp_path):
 
 
 # ============================================================================ 8. the socket file
+@pytest.mark.slow
 def test_a_deleted_socket_file_is_noticed_and_rebound(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()

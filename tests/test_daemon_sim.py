@@ -60,6 +60,7 @@ def _wait_rows(rows: list, t_sim: float, what: str) -> float:
     return rows[-1][0]
 
 
+@pytest.mark.slow
 def test_arms_holds_10s_with_flicks_then_pendctl_stop(tmp_path):
     """In lock step: a flick through the CLI, then 10 s of simulated time with four more 2 s
     apart through the socket, every cycle of those streamed by `record`; no stall can trip it
@@ -142,6 +143,7 @@ def test_socket_is_owner_only_and_a_second_daemon_is_refused(tmp_path):
         assert d.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_trip_latches_records_and_reset_rearms_only_inside_the_window(tmp_path):
     with DaemonProc(tmp_path, "limits.stroke=0.06", *RELAXED) as d:
         d.wait_socket()
@@ -201,6 +203,7 @@ def test_exit_on_fault_exits_nonzero_at_null(tmp_path):
     assert len(list(d.frdir.glob("trip-*.csv"))) == 1
 
 
+@pytest.mark.slow
 def test_record_streams_the_simulate_csv_format_and_plot_reads_it(tmp_path):
     with DaemonProc(tmp_path, *LOCKSTEP) as d:  # in real time a stall could rail the valve
         d.wait_socket()
@@ -225,6 +228,7 @@ def test_record_streams_the_simulate_csv_format_and_plot_reads_it(tmp_path):
 
 # ---------------------------------------------------------------------------- sd_notify
 @pytest.mark.parametrize("abstract", [False, True], ids=["path", "abstract"])
+@pytest.mark.slow
 def test_sd_notify_ready_watchdog_pace_stall_and_stopping(tmp_path, abstract):
     addr = f"@pendctl-test-{os.getpid()}-{time.monotonic_ns()}" if abstract else str(tmp_path / "notify")
     lis = NotifyListener(addr)

@@ -232,6 +232,7 @@ def test_calibrate_refuses_a_broken_wire(simdaq, tmp_path):
     assert not (tmp_path / "zeros.yaml").exists()
 
 
+@pytest.mark.slow
 def test_simdaq_user_errors():
     r = run_cli("simdaq", "--config", str(BRIDGE), "--link", "/dev/no-such-tty")
     assert r.returncode == 2 and "no such serial device" in r.stderr

@@ -60,6 +60,7 @@ def residuals(t: np.ndarray, a: np.ndarray, flick_t: list[float]) -> list[float]
     return [float(a[(t >= f + CALM_AFTER_S) & (t < e)].max()) for f, e in zip(flick_t, ends, strict=True)]
 
 
+@pytest.mark.slow
 def test_balance_15s_with_flicks(hil):
     sd, d = hil.lockstep()
     t_next = FIRST_S

@@ -64,6 +64,7 @@ def _case(name: str, tmp, sd_path: str) -> tuple[list[str], str]:
 
 @pytest.mark.parametrize("name", ["no_such_tty", "not_a_tty", "devport_refused", "bridge_silent",
                                   "bad_value", "unknown_key"])
+@pytest.mark.slow
 def test_user_error_is_one_line_exit_2_and_the_valve_never_leaves_null(hil, tmp_path, name):
     sd = hil.simdaq(*(["--silence"] if name == "bridge_silent" else []))
     sets, phrase = _case(name, tmp_path, sd.path)

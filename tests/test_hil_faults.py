@@ -67,6 +67,7 @@ def valve_holds_null(sd, rec, after_row) -> None:
 
 # ---------------------------------------------------------------------------- 2. stroke limit
 @REALTIME
+@pytest.mark.slow
 def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     """In real time (not lock step): a person stands the pendulum up and resets while the
     valve is at its null; in lock step the rig would fall in the simulated seconds a reset takes."""
@@ -185,6 +186,7 @@ def test_angle_wire_break_trips_within_two_cycles(hil):
 
 
 # ---------------------------------------------------------------------------- 3b. valve chatter
+@pytest.mark.slow
 def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(hil):
     """The truth the daemon has not met before: the pneumatic drive with 5 ms of I/O delay. The
     shipped loop slams 0-10 V there (40 swings a second); the daemon trips valve_chatter on the
@@ -212,6 +214,7 @@ def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(
 
 
 # ---------------------------------------------------------------------------- 4. DRDY stuck
+@pytest.mark.slow
 def test_drdy_stuck_is_a_typed_timeout_a_trip_and_no_hang(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)
@@ -278,6 +281,7 @@ def stop_without_link(d) -> None:
 
 
 @REALTIME
+@pytest.mark.slow
 def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(hil):
     sd, d = hil.running(watchdog_ms=WATCHDOG_S * 1e3)
     settle()
@@ -304,6 +308,7 @@ def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(
 
 
 @REALTIME
+@pytest.mark.slow
 def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
     relay = hil.relay()  # a null-modem cable between two ptys
     sd = hil.simdaq(link=relay.a, watchdog_ms=WATCHDOG_S * 1e3)
@@ -331,6 +336,7 @@ def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
 
 
 @REALTIME
+@pytest.mark.slow
 def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
     """CI once saw simdaq die of EIO in the cable test: the cable was pulled between a request
     and its reply. Here the reply waits 3 s (--latency-ms) and the cable is pulled 1 s in:
@@ -357,6 +363,7 @@ def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
 
 
 @REALTIME
+@pytest.mark.slow
 def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
     sd, d = hil.running()
     settle()
@@ -373,6 +380,7 @@ def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
 
 # ---------------------------------------------------------------------------- 6. SIGKILL
 @REALTIME
+@pytest.mark.slow
 def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
     sd, d = hil.running(watchdog_ms=60000)  # a card without a watchdog, as the PCL-812PG is
     settle()
@@ -409,6 +417,7 @@ SHORT_STALL_S = 0.02  # far under the latency limit and the watchdog
 
 
 @REALTIME
+@pytest.mark.slow
 def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
     sd, d = hil.running(watchdog_ms=250)
     settle()
@@ -463,6 +472,7 @@ def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
 
 
 # ---------------------------------------------------------------------------- 8. corrupt replies
+@pytest.mark.slow
 def test_corrupt_replies_counted_tolerated_then_a_trip(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)

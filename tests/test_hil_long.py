@@ -40,6 +40,7 @@ def hil(tmp_path, request):
         yield h
 
 
+@pytest.mark.slow
 def test_lockstep_10_minutes_with_random_flicks(hil):
     sd, d = hil.lockstep()  # a stalled simdaq must not count here: tests/hil.py LOCKSTEP_SETS
     rss0 = d.rss_kb(), sd.rss_kb()
@@ -82,6 +83,8 @@ def test_lockstep_10_minutes_with_random_flicks(hil):
 
 
 @pytest.mark.soak
+@pytest.mark.slow  # so the fast tier's -m "not slow" (which replaces addopts' -m) leaves it out too
+@pytest.mark.serial  # real time: alone under xdist
 def test_realtime_soak(hil):
     """A few minutes in real time with flicks; prints trips, overruns and latency figures."""
     sd, d = hil.running(watchdog_ms=100)

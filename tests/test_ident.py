@@ -262,6 +262,7 @@ def test_simulate_experiment_writes_what_excite_records(tmp_path, capsys):
         capsys, "simulate", "--config", str(CONFIG), "--experiment", "swing", "--duration", "3")
 
 
+@pytest.mark.slow
 def test_identify_prints_the_table_the_design_and_writes_an_includable_fragment(tmp_path, recordings, capsys):
     frag = tmp_path / "identified.yaml"
     code, out, _ = cli(capsys, "identify", *map(str, recordings.values()), "--config", str(CONFIG),

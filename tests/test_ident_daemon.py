@@ -49,6 +49,7 @@ def test_the_excite_request_checks_its_field():
         assert check({"cmd": "excite", "experiment": bad})[1].startswith("experiment: got "), bad
 
 
+@pytest.mark.slow
 def test_daemon_end_to_end_excite_and_identify(tmp_path):
     """pendctl start (lock step, free run, bring-up), every experiment excited, identified. The
     simulated rod hangs swinging from 0.1 rad (no pivot friction keeps it swinging)."""
@@ -137,6 +138,7 @@ def hil(tmp_path, request):
 HIL_SIMDAQ = ("--set", "rig.rod=down")  # the simulated card's rig: the rod turned down
 
 
+@pytest.mark.slow
 def test_hil_steps_identify_as_on_the_card(hil, tmp_path):
     """The steps experiment over the serial bridge to simdaq (lock step), identified."""
     sd = hil.simdaq(*HIL_SIMDAQ, lockstep=True, watchdog_ms=5000)
@@ -154,6 +156,7 @@ def test_hil_steps_identify_as_on_the_card(hil, tmp_path):
     assert at_null(sd.truth()["valve_v"])
 
 
+@pytest.mark.slow
 def test_hil_a_wire_break_during_an_experiment_ends_it_with_the_null(hil, tmp_path):
     sd = hil.simdaq(*HIL_SIMDAQ)
     d = hil.daemon(sd.path, "ident.bring_up=true", "ident.drive.duration_s=20")

@@ -268,6 +268,7 @@ SYSTEM_PY = Path("/usr/bin/python3")
 @pytest.mark.slow
 @pytest.mark.skipif(not list(Path("/usr/lib").glob("python3*/EXTERNALLY-MANAGED")),
                     reason="no externally managed (PEP 668) system python here")
+@pytest.mark.slow
 def test_bootstrap_installs_where_the_system_pip_is_refused(tmp_path):
     """The README's situation on Debian 12: the system python refuses pip (PEP 668); the
     bootstrap makes a venv with it and installs pendctl there, and a second run keeps it."""
@@ -289,3 +290,17 @@ def test_bootstrap_installs_where_the_system_pip_is_refused(tmp_path):
     again = subprocess.run(["sh", str(BOOTSTRAP), "--venv", str(venv), "--no-editable"],
                            capture_output=True, text=True, timeout=600, env=env)
     assert again.returncode == 0 and "(kept;" in again.stdout, again.stderr[-3000:]
+
+
+def test_readme_fast_tier_is_the_one_tools_fast_tier_runs():
+    """README's fast tier and tools/fast_tier.py (which checks it imports every module) agree."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fast_tier", ROOT / "tools" / "fast_tier.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    lines = [line.strip() for line in readme_section("Tests").splitlines() if line.startswith("    ")]
+    fast = [shlex.split(line.split(" #", 1)[0]) for line in lines if "not slow" in line]
+    assert fast and fast[0][:3] == [".venv/bin/python", "-m", "pytest"], lines
+    assert fast[0][3:] == mod.FAST
+    assert "tools/fast_tier.py" in readme_section("Tests")

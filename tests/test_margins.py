@@ -131,6 +131,7 @@ def test_gain_margins_are_where_the_eigenvalues_cross_the_unit_circle(overrides,
 
 @pytest.mark.parametrize("overrides,path", VARIANTS, ids=IDS)
 @pytest.mark.parametrize("which", ["as_run", "full_state"])
+@pytest.mark.slow
 def test_delay_margin_is_where_a_delayed_loop_goes_unstable(overrides, path, which):
     cfg, r = _setup(overrides, path)
     T = 1 / r.rate_hz
@@ -224,6 +225,7 @@ def _pendctl(*args: str, pre: str = "pass") -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_design_prints_and_serialises_the_margins():
     out = _pendctl("design", "--config", str(CONFIG))
     assert out.returncode == 0, out.stderr
@@ -243,6 +245,7 @@ def test_design_prints_and_serialises_the_margins():
         assert m[side]["eigen_check"]["agree"] is True
 
 
+@pytest.mark.slow
 def test_design_plot_writes_bode_and_nyquist(tmp_path):
     png = tmp_path / "bode.png"
     out = _pendctl("design", "--config", str(CONFIG), "--plot", str(png))
@@ -250,6 +253,7 @@ def test_design_plot_writes_bode_and_nyquist(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 30_000
 
 
+@pytest.mark.slow
 def test_design_plot_without_matplotlib_is_one_line(tmp_path):
     out = _pendctl("design", "--config", str(CONFIG), "--plot", str(tmp_path / "x.png"),
                    pre="sys.modules['matplotlib'] = None")

@@ -242,6 +242,7 @@ def fresh_scrape(port: int, timeout: float = 20.0) -> dict:
             time.sleep(0.1)
 
 
+@pytest.mark.slow
 def test_a_stopped_daemon_is_a_503_not_frozen_figures(served):
     """SIGSTOP the daemon: no snapshot comes, and after STALE_S the exporter answers 503 (the
     scraper marks the target down); SIGCONT: figures again."""
@@ -259,6 +260,7 @@ def test_a_stopped_daemon_is_a_503_not_frozen_figures(served):
     assert value(fresh_scrape(port), "pendctl_loop_cycles_total") > 0
 
 
+@pytest.mark.slow
 def test_the_exporter_stalled_or_killed_leaves_the_loop_running_and_dies_with_the_daemon(tmp_path):
     """SIGSTOP of the exporter: snapshots dropped and counted, the daemon unaffected. SIGKILL of
     it: the loop runs on at its rate, RUNNING, one event, a new exporter, counters monotonic.
@@ -313,6 +315,7 @@ def test_the_exporter_stalled_or_killed_leaves_the_loop_running_and_dies_with_th
         assert refused(port)
 
 
+@pytest.mark.slow
 def test_an_exporter_that_keeps_dying_is_down_and_the_loop_runs_on(tmp_path):
     port = free_port()
     with metrics_daemon(tmp_path, port) as d:
@@ -426,6 +429,7 @@ def test_a_port_taken_is_one_line_and_the_valve_untouched(tmp_path):
     assert not (tmp_path / "s.sock").exists()  # the socket removed again, nothing was opened
 
 
+@pytest.mark.slow
 def test_the_library_missing_is_one_line(tmp_path):
     """A real import failure: a prometheus_client package on PYTHONPATH that raises ImportError."""
     fake = tmp_path / "site" / "prometheus_client"

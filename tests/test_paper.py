@@ -96,6 +96,7 @@ def test_stick_friction_settles_with_a_quiet_valve(coulomb):
     assert s["valve_std_v"] < VALVE_STD_MAX_V, s
 
 
+@pytest.mark.slow
 def test_friction_cannot_hide_a_loop_past_its_delay_margin():
     # Add whole samples of delay before the valve: within the delay margin the loop holds with
     # a quiet valve; one sample past it (where the eigenvalues say) the linear loop is unstable.

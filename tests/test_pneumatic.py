@@ -435,6 +435,7 @@ def _closed_loop(rate: float, cls=PneumaticPlant, overrides: tuple[str, ...] = (
     return simulate(cfg, 3.0, [(0.2, 0.5)], backend=SimBackend(cfg, rig=rig, mode="lockstep"))
 
 
+@pytest.mark.slow
 def test_closed_loop_on_the_pneumatic_rig_within_1e4_rad_of_solve_ivp():
     """The shipped controller at 1 kHz through pendctl.simulate on a rig whose plant is the
     pneumatic drive, against the same rig with the reference integrator (friction off,
@@ -445,6 +446,7 @@ def test_closed_loop_on_the_pneumatic_rig_within_1e4_rad_of_solve_ivp():
     assert err.max() < 1e-4, err.max()
 
 
+@pytest.mark.slow
 def test_bang_bang_valve_record_replayed_within_bounds_of_solve_ivp():
     """At 200 Hz the pre-retune loop limit-cycles on this rig with the valve slamming 0-10 V
     (a closed-loop comparison there measures the loop's sensitivity, an A/D step flipping,

@@ -57,6 +57,7 @@ def tripped(tmp_path_factory):
         yield d
 
 
+@pytest.mark.slow
 def test_save_renders_a_frame_with_traces_states_and_the_trip(tripped, tmp_path):
     out = tmp_path / "frame.png"
     trip_again(tripped)
@@ -92,6 +93,7 @@ def test_no_daemon_is_one_line(tmp_path):
                     "no daemon running")
 
 
+@pytest.mark.slow
 def test_the_stream_drops_parts_for_a_client_that_does_not_read(tripped):
     """A client that stops reading loses parts (counted in ``dropped``) and keeps its connection:
     nothing queues in the daemon and nobody waits."""

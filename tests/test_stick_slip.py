@@ -36,6 +36,7 @@ from bench_stick_slip import measured_deg, predicted_deg
     (["rig.drive=pneumatic"], (2.0, 5.0, 10.0), 1.20, 1.40),
     (["controller.friction_compensation.kind=stick"], (2.0, 5.0, 10.0), 0.68, 1.12),
 ], ids=["plain", "filtered-derivative", "input_max-0.6", "angle-weight-x2", "pneumatic", "stick"])
+@pytest.mark.slow
 def test_the_prediction_is_the_residual_the_rig_shows(sets, fcs, lo, hi):
     for fc in fcs:
         ratio = measured_deg(sets, fc) / predicted_deg(sets, fc)
@@ -117,6 +118,7 @@ def _design(*sets: str, json_out: bool = False) -> subprocess.CompletedProcess:
     return subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=60)
 
 
+@pytest.mark.slow
 def test_pendctl_design_prints_and_serialises_the_prediction():
     r = _design("plant.friction.static=6.0", json_out=True)
     assert r.returncode == 0, r.stderr
@@ -140,6 +142,7 @@ def test_pendctl_design_prints_and_serialises_the_prediction():
     (["plant.friction.static=400"], "passes limits.angle 20.1 deg before the slider breaks away"),
     (["controller.friction_compensation.kind=stick"], "kind stick's pull-back is not in it"),
 ])
+@pytest.mark.slow
 def test_pendctl_design_says_where_the_prediction_does_not_hold(sets, says, capsys):
     """In this process (the same main() the command runs; the process boundary is tested above)."""
     assert main(["design", "--config", str(CONFIG), *(a for s in sets for a in ("--set", s))]) == 0

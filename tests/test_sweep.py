@@ -187,6 +187,7 @@ def _csv_without_engine(path: Path) -> list[list[str]]:
     return [header[:-1], *(r[:-1] for r in rows)]
 
 
+@pytest.mark.slow
 def test_a_local_cluster_gives_the_local_results_case_by_case(tmp_path):
     distributed = pytest.importorskip("distributed")
     local, dask, one = tmp_path / "local", tmp_path / "dask", tmp_path / "one"
@@ -288,6 +289,7 @@ def test_hostile_flags_are_one_line_exit_2(tmp_path, capsys, flags, needle):
     assert len(err.strip().splitlines()) == 1 and needle in err, err
 
 
+@pytest.mark.slow
 def test_argparse_refusals_are_one_line_too():
     for bad in (["--samples", "1e9"], ["--metric", "nope"], ["--workers", "many"]):
         r = pendctl("sweep", "--config", str(CONFIG), "--vary", f"{K}=x0.7:1.3:2", "--out", "/tmp/x.csv",
@@ -310,6 +312,7 @@ def test_missing_dask_names_the_extra(tmp_path):
                                 "installed: pip install 'pendctl[cluster]'")
 
 
+@pytest.mark.slow
 def test_unreachable_schedulers_fail_in_bounded_time(tmp_path):
     pytest.importorskip("distributed")
     with socket.socket() as closed:  # a port nobody listens on
@@ -339,6 +342,7 @@ def _children(pid: int) -> set[int]:
     return out
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_workers_and_writes_nothing(tmp_path):
     out = tmp_path / "sweep.csv"
     p = subprocess.Popen([sys.executable, "-m", "pendctl", "sweep", "--config", str(CONFIG),
@@ -477,6 +481,7 @@ def _batch_against_one_path(sets: list[str], varies: list[str], samples: int | N
     return seen
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_on_random_mismatched_rigs():
     seen = _batch_against_one_path(
         ["rig.friction.static=12"],
@@ -486,12 +491,14 @@ def test_batch_is_the_one_path_on_random_mismatched_rigs():
     assert seen["angle"] + seen["stroke"] >= 5, seen
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_spool_lag_and_whole_period_delays():
     seen = _batch_against_one_path([], ["rig.delay_s=0:0.02:5", "rig.spool_cutoff_hz=8:100:3",
                                         "rig.K=x0.8:1.2:2"])  # 5 ms steps: exactly 0-4 periods
     assert seen["held"] + seen["fell"] == 30
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_the_other_estimator_and_wrong_sensors():
     seen = _batch_against_one_path(
         ["controller.rate_hz=1000", "estimator.kind=filtered_derivative", "estimator.lowpass_hz=40",
@@ -500,6 +507,7 @@ def test_batch_is_the_one_path_with_the_other_estimator_and_wrong_sensors():
     assert seen["held"] + seen["fell"] == 8
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_the_feedback_bounded():
     varies = ["rig.K=x0.6:1.4:3", "rig.delay_s=0:0.04:3", "rig.friction.coulomb=0:10:3"]
     seen = _batch_against_one_path(["controller.output_limit=1.5", "rig.friction.static=15"], varies,

@@ -242,6 +242,7 @@ def test_every_way_into_and_out_of_running_starts_counting_afresh():
     assert _clean(cyc.swings)
 
 
+@pytest.mark.slow
 def test_the_batch_sweep_engine_trips_where_the_one_path_does():
     from tests.test_sweep import _batch_against_one_path
 
