@@ -144,6 +144,7 @@ def test_socket_is_owner_only_and_a_second_daemon_is_refused(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_trip_latches_records_and_reset_rearms_only_inside_the_window(tmp_path):
     with DaemonProc(tmp_path, "limits.stroke=0.06", *RELAXED) as d:
         d.wait_socket()
@@ -191,6 +192,7 @@ def test_trip_latches_records_and_reset_rearms_only_inside_the_window(tmp_path):
     assert_stopped_at_null(d, "SIGTERM")
 
 
+@pytest.mark.serial
 def test_exit_on_fault_exits_nonzero_at_null(tmp_path):
     with DaemonProc(tmp_path, "limits.stroke=0.06", "daemon.exit_on_fault=true", *RELAXED) as d:
         d.wait_socket()
@@ -229,6 +231,7 @@ def test_record_streams_the_simulate_csv_format_and_plot_reads_it(tmp_path):
 # ---------------------------------------------------------------------------- sd_notify
 @pytest.mark.parametrize("abstract", [False, True], ids=["path", "abstract"])
 @pytest.mark.slow
+@pytest.mark.serial
 def test_sd_notify_ready_watchdog_pace_stall_and_stopping(tmp_path, abstract):
     addr = f"@pendctl-test-{os.getpid()}-{time.monotonic_ns()}" if abstract else str(tmp_path / "notify")
     lis = NotifyListener(addr)

@@ -50,6 +50,7 @@ def test_the_excite_request_checks_its_field():
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_daemon_end_to_end_excite_and_identify(tmp_path):
     """pendctl start (lock step, free run, bring-up), every experiment excited, identified. The
     simulated rod hangs swinging from 0.1 rad (no pivot friction keeps it swinging)."""
@@ -84,6 +85,7 @@ def test_daemon_end_to_end_excite_and_identify(tmp_path):
         assert "Traceback" not in d.stderr()
 
 
+@pytest.mark.serial
 def test_a_balancing_daemon_refuses_experiments_in_one_line(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -107,6 +109,7 @@ def _stream_header(sock_path: str, name: str) -> socket.socket:
     return s
 
 
+@pytest.mark.serial
 def test_a_client_gone_ends_the_experiment_at_the_null_and_one_at_a_time(tmp_path):
     """Real time: a second request is refused while one runs; closing the first (Ctrl-C on
     pendctl excite) ends it, IDLE at the null."""
@@ -157,6 +160,7 @@ def test_hil_steps_identify_as_on_the_card(hil, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_hil_a_wire_break_during_an_experiment_ends_it_with_the_null(hil, tmp_path):
     sd = hil.simdaq(*HIL_SIMDAQ)
     d = hil.daemon(sd.path, "ident.bring_up=true", "ident.drive.duration_s=20")

@@ -58,6 +58,7 @@ def tripped(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_save_renders_a_frame_with_traces_states_and_the_trip(tripped, tmp_path):
     out = tmp_path / "frame.png"
     trip_again(tripped)
@@ -94,6 +95,7 @@ def test_no_daemon_is_one_line(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_the_stream_drops_parts_for_a_client_that_does_not_read(tripped):
     """A client that stops reading loses parts (counted in ``dropped``) and keeps its connection:
     nothing queues in the daemon and nobody waits."""
@@ -155,6 +157,7 @@ def _gui_reason() -> str:
 
 
 @pytest.mark.skipif(bool(_gui_reason()), reason=_gui_reason() or "-")
+@pytest.mark.serial
 def test_the_window_under_xvfb_draws_the_traces(tripped, tmp_path):
     from PIL import ImageGrab
 
