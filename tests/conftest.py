@@ -77,9 +77,10 @@ def json_line_request(path: str, msg: dict, timeout: float = 10.0) -> dict:
 # README's test command runs the suite on pytest-xdist workers. A test marked ``serial`` (the
 # real-time HIL tests, and the daemon tests that need a real-time daemon not to trip or a CLI to
 # answer within its timeout: their bounds are wall clock, and a second CPU-bound worker beside
-# them is a load they were not measured under) runs alone: it takes an exclusive lock every other test takes shared, so while it runs the
-# other workers wait between two tests. A turnstile (the gate) keeps the shared takers from
-# starving it. Without xdist (plain `pytest`, the mutation runs) nothing is locked.
+# them is a load they were not measured under) runs alone: it takes an exclusive lock every
+# other test takes shared, so while it runs the other workers wait between two tests. A
+# turnstile (the gate) keeps the shared takers from starving it. Without xdist (plain
+# `pytest`, the mutation runs) nothing is locked.
 def _lock(path: Path, mode: int):
     import fcntl
 

@@ -31,6 +31,7 @@ class ReferencePlant(Plant):
 
 
 @pytest.mark.parametrize("rate", [200.0, 1000.0])
+@pytest.mark.slow
 def test_fixed_step_within_1e4_rad_of_solve_ivp_over_5s_closed_loop(rate):
     # stick friction off; 16-bit converters and no noise so both loops see the same numbers
     cfg = load("plant.friction.model=none", f"controller.rate_hz={rate}", "sensors.adc_bits=16",

@@ -41,6 +41,7 @@ def test_simulate_writes_csv_plot_and_json(tmp_path):
     assert png2.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_simulate_text_summary_is_one_readable_line():
     r = pendctl("simulate", "--config", str(CONFIG), "--duration", "3", "--flick", "1:0.3")
     assert r.returncode == 0, r.stderr
@@ -56,12 +57,14 @@ def test_simulate_text_summary_is_one_readable_line():
     (["--out", "/nonexistent-dir/x.csv"], "--out"),
     (["--duration", "ten"], "--duration"),
 ])
+@pytest.mark.slow
 def test_simulate_user_errors_are_one_line(args, needle):
     r = pendctl("simulate", "--config", str(CONFIG), *args)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and needle in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_plot_of_a_missing_or_foreign_file(tmp_path):
     r = pendctl("plot", str(tmp_path / "nope.csv"), "-o", str(tmp_path / "x.png"))
     assert r.returncode == 2 and "no such file" in r.stderr

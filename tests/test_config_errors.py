@@ -75,6 +75,7 @@ def test_bad_config_is_one_line_naming_the_key(tmp_path, name, text, key):
 
 
 @pytest.mark.parametrize("name,text,key", BAD_TEXTS[:6], ids=[b[0] for b in BAD_TEXTS[:6]])
+@pytest.mark.slow
 def test_cli_bad_config_exit_2_no_traceback(tmp_path, name, text, key):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -96,6 +97,7 @@ def test_cli_bad_config_exit_2_no_traceback(tmp_path, name, text, key):
     ("plant: \x00\n", "special characters are not allowed"),
     ("plant: !!python/object:os.system x\n", "could not determine a constructor"),
 ])
+@pytest.mark.slow
 def test_file_level_problems_are_one_line(tmp_path, content, needle):
     path = tmp_path / "x.yaml"
     path.write_text(content)
@@ -104,12 +106,14 @@ def test_file_level_problems_are_one_line(tmp_path, content, needle):
     assert out.stderr.count("\n") == 1 and needle in out.stderr, out.stderr
 
 
+@pytest.mark.slow
 def test_missing_file_and_directory(tmp_path):
     for path, needle in ((tmp_path / "nope.yaml", "no such file"), (tmp_path, "is a directory")):
         out = run_check(path)
         assert out.returncode == 2 and needle in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_set_override_is_validated_and_named():
     out = run_check(CONFIG, "--set", "plant.m1=-3")
     assert out.returncode == 2
@@ -123,18 +127,21 @@ def test_set_override_parses_yaml_lists():
 
 
 @pytest.mark.parametrize("bad", ["plant.m1", "=3", "plant..m1=3", "plant.m1.x=3"])
+@pytest.mark.slow
 def test_malformed_set_is_one_line(bad):
     out = run_check(CONFIG, "--set", bad)
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert out.stderr.count("\n") == 1, out.stderr
 
 
+@pytest.mark.slow
 def test_wrong_flag_is_one_line_exit_2():
     out = subprocess.run([sys.executable, "-m", "pendctl", "simulate", "--config", str(CONFIG), "--bogus"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "--bogus" in out.stderr
 
 
+@pytest.mark.slow
 def test_good_config_summary():
     out = run_check(CONFIG)
     assert out.returncode == 0, out.stderr
@@ -149,6 +156,7 @@ def test_yaml_exponents_without_a_dot_are_numbers(tmp_path):
 
 @pytest.mark.parametrize("name", ["pendulum.yaml", "long-pendulum.yaml", "lab.yaml", "bridge.yaml",
                                   "hil.yaml"])
+@pytest.mark.slow
 def test_shipped_configs_validate(tmp_path, name):
     out = run_check(CONFIG.parent / name, "--no-host-checks")
     assert out.returncode == 0, out.stderr

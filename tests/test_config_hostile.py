@@ -67,6 +67,7 @@ def here(tmp_path: Path) -> list[str]:
 # ---------------------------------------------------------------------- 1. the valve null
 @pytest.mark.parametrize("config", [CONFIG, LAB], ids=["pendulum", "lab"])
 @pytest.mark.parametrize("null", ["0.0", "10.0", "0.99", "9.01", "-0.5", "11.0"])
+@pytest.mark.slow
 def test_a_null_at_or_near_a_rail_is_refused(config, null):
     r = check(config, f"valve.null_voltage={null}")
     one_line_exit_2(r, "config error: --set: valve.null_voltage", f"got {float(null)}")
@@ -81,6 +82,7 @@ def test_the_null_margin_is_ten_percent_of_the_configured_span():
 
 
 @pytest.mark.parametrize("bits", [1, 2, 3])
+@pytest.mark.slow
 def test_a_coarse_dac_is_refused(bits):
     one_line_exit_2(check(CONFIG, f"valve.dac_bits={bits}"), "valve.dac_bits", "[8, 16]")
 
@@ -90,11 +92,13 @@ def test_a_coarse_dac_is_refused(bits):
     (["valve.dac_bits=10"], "5.0049"),  # code 512 of 1023
     (["valve.dac_max=9.5", "valve.max_voltage=9.5", "valve.dac_bits=8"], "4.9922"),  # code 134
 ])
+@pytest.mark.slow
 def test_a_null_the_dac_cannot_write_is_refused_naming_what_it_would_write(sets, written):
     line = one_line_exit_2(check(CONFIG, *sets), "valve.null_voltage", "got 5.0", f"{written} V")
     assert "2.44 mV" in line
 
 
+@pytest.mark.slow
 def test_a_null_on_a_dac_code_passes_and_the_summary_prints_the_written_null(tmp_path):
     r = check(CONFIG, *here(tmp_path))
     assert r.returncode == 0, r.stderr
@@ -129,6 +133,7 @@ def test_the_schema_defaults_and_voltage_ranges_are_the_0_10_V_family():
 
 
 # ---------------------------------------------------------------------- 2. duplicate keys
+@pytest.mark.slow
 def test_a_second_valve_section_is_refused_naming_both_lines(tmp_path):
     first = GOOD.splitlines().index("valve:") + 1
     path = tmp_path / "dup.yaml"
@@ -138,6 +143,7 @@ def test_a_second_valve_section_is_refused_naming_both_lines(tmp_path):
     assert f"line {second}," in line and f"valve: duplicate key (first at line {first})" in line
 
 
+@pytest.mark.slow
 def test_a_duplicate_key_inside_a_section_is_refused_with_its_path(tmp_path):
     path = tmp_path / "dup.yaml"
     path.write_text(GOOD.replace("  null_voltage: 5.0", "  null_voltage: 5.0\n  null_voltage: 0.0"))
@@ -154,6 +160,7 @@ def test_duplicates_in_a_set_value_and_merge_keys():
 
 
 # ---------------------------------------------------------------------- 3. hostile files
+@pytest.mark.slow
 def test_a_fifo_as_config_does_not_block(tmp_path):
     fifo = tmp_path / "fifo.yaml"
     os.mkfifo(fifo)
@@ -162,10 +169,12 @@ def test_a_fifo_as_config_does_not_block(tmp_path):
     assert time.monotonic() - t0 < 20
 
 
+@pytest.mark.slow
 def test_dev_zero_as_config_is_refused_without_reading_it():
     one_line_exit_2(check("/dev/zero", timeout=20), "/dev/zero: is a character device")
 
 
+@pytest.mark.slow
 def test_a_50_mb_config_is_refused_fast(tmp_path):
     big = tmp_path / "big.yaml"
     with open(big, "w") as f:
@@ -185,6 +194,7 @@ def laughs(levels: int = 9) -> str:
 
 
 @pytest.mark.parametrize("where", ["unknown section", "inside plant", "top level"])
+@pytest.mark.slow
 def test_billion_laughs_are_refused_fast_in_any_key(tmp_path, where):
     body = laughs()
     if where == "unknown section":
@@ -207,6 +217,7 @@ def test_billion_laughs_in_a_set_value_and_a_recursive_alias():
 
 
 @pytest.mark.parametrize("style", ["flow", "block"])
+@pytest.mark.slow
 def test_3000_deep_nesting_is_one_line_not_a_recursion_error(tmp_path, style):
     if style == "flow":
         text = GOOD + "\nextras: " + "[" * 3000 + "]" * 3000 + "\n"
@@ -217,6 +228,7 @@ def test_3000_deep_nesting_is_one_line_not_a_recursion_error(tmp_path, style):
     one_line_exit_2(check(path), "nesting deeper than 32 levels")
 
 
+@pytest.mark.slow
 def test_a_5000_digit_integer_is_one_line_in_a_file_and_in_set(tmp_path):
     path = tmp_path / "int.yaml"
     path.write_text(GOOD.replace("  seed: 1 ", "  seed: " + "7" * 5000 + " "))
@@ -225,6 +237,7 @@ def test_a_5000_digit_integer_is_one_line_in_a_file_and_in_set(tmp_path):
     assert "7" * 100 not in line
 
 
+@pytest.mark.slow
 def test_non_utf8_config_is_one_line(tmp_path):
     path = tmp_path / "x.yaml"
     path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")
@@ -251,6 +264,7 @@ def test_a_huge_value_is_never_printed_whole():
     ("plant.friction.stiffness", "1e15"), ("estimator.kalman.slider_noise", "1e-30"),
     ("rig.seed", "-1"), ("sensors.slider.scale", "1e-12"), ("daemon.status_interval_s", "1e-9"),
 ])
+@pytest.mark.slow
 def test_values_outside_their_physical_range_are_one_line(key, value):
     one_line_exit_2(check(CONFIG, f"{key}={value}"), f"config error: --set: {key}: got")
 
@@ -319,6 +333,7 @@ def test_hil_latency_of_150_ms_at_200_hz_stays_valid():
     assert lc.config.limits.max_latency_ms == 150.0 and lc.config.controller.rate_hz == 200.0
 
 
+@pytest.mark.slow
 def test_an_inf_in_q_is_one_line_not_six(tmp_path):
     for q in ("[.inf, 1, 1, 1, 1]", "[[1,0,0,0,0],[0,1,0,0,0],[0,0,.inf,0,0],[0,0,0,1,0],[0,0,0,0,1]]"):
         path = tmp_path / "q.yaml"
@@ -337,6 +352,7 @@ def test_the_stroke_limit_must_be_inside_the_slider_sensor_span():
     load_config(CONFIG, ["limits.stroke=0.24"])  # inside both
 
 
+@pytest.mark.slow
 def test_the_stroke_limit_against_the_calibrated_zero(tmp_path):
     from pendctl.calibration import write_zeros
     from pendctl.control.sensors import Zeros
@@ -497,6 +513,7 @@ def test_check_config_rejects_exactly_what_start_rejects(tmp_path, capsys):
     assert (tmp_path / "new").is_dir()  # start made the recorder's folder; check-config did not
 
 
+@pytest.mark.slow
 def test_simulate_runs_the_same_design_checks():
     r = pendctl("simulate", "--config", str(CONFIG), "--duration", "0.5",
                 "--set", "controller.lqr.Q=[0,0,0,0,0]")
@@ -506,6 +523,7 @@ def test_simulate_runs_the_same_design_checks():
     one_line_exit_2(r, "integration sub-steps")
 
 
+@pytest.mark.slow
 def test_design_failures_name_the_keys_and_print_no_warnings():
     r = check(CONFIG, "controller.lqr.state_max=[1e-9,1e-9,1e-9,1e-9,1e-9]", "controller.lqr.input_max=10")
     line = one_line_exit_2(r, "the controller design failed (", "Riccati")
@@ -515,12 +533,14 @@ def test_design_failures_name_the_keys_and_print_no_warnings():
 
 
 # ---------------------------------------------------------------------- 8. small items
+@pytest.mark.slow
 def test_an_unknown_set_key_blames_set_with_a_did_you_mean():
     one_line_exit_2(check(CONFIG, "nosuch.key=1"), "config error: --set: nosuch: got an unknown key")
     line = one_line_exit_2(check(CONFIG, "valve.nul_voltage=5"), "config error: --set: valve.nul_voltage")
     assert "did you mean 'null_voltage'?" in line and "expected one of null_voltage, min_voltage" in line
 
 
+@pytest.mark.slow
 def test_an_unknown_file_key_says_unknown_key(tmp_path):
     path = tmp_path / "k.yaml"
     path.write_text(GOOD.replace("  tau: 0.12", "  tua: 0.12"))

@@ -19,6 +19,7 @@ from tests.conftest import load
 
 
 @given(st.floats(allow_nan=True, allow_infinity=True))
+@pytest.mark.slow
 def test_valve_output_is_always_a_dac_step_inside_the_span(u):
     cfg = load()
     valve = ValveOutput(cfg.valve)

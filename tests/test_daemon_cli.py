@@ -57,6 +57,7 @@ def test_bad_flags(args):
 
 
 @pytest.mark.parametrize("cmd", [["start"], ["status"], ["stop"], ["bench", "--duration", "1"]])
+@pytest.mark.slow
 def test_bad_config(tmp_path, cmd):
     missing = tmp_path / "missing.yaml"
     one_line_exit_2(pendctl(*cmd, "--config", str(missing)), "config error", str(missing))

@@ -84,6 +84,7 @@ STOPS = (*CLEAN, "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGABRT", "SIGVTAL
 
 
 @pytest.mark.parametrize("name", STOPS)
+@pytest.mark.slow
 def test_every_terminating_signal_is_a_controlled_stop_at_null(tmp_path, name):
     sig = getattr(signal, name)
     addr = str(tmp_path / "notify")
@@ -103,6 +104,7 @@ def test_every_terminating_signal_is_a_controlled_stop_at_null(tmp_path, name):
     assert lis.times("STOPPING=1"), lis.messages[-5:]
 
 
+@pytest.mark.slow
 def test_sigpipe_does_not_stop_the_daemon_where_it_is_ignored(tmp_path):
     """CPython ignores SIGPIPE (a client gone is an EPIPE): it must not stop a balancing loop."""
     with DaemonProc(tmp_path, *RELAXED) as d:
@@ -124,6 +126,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+@pytest.mark.slow
 def test_sigpipe_is_a_controlled_stop_where_it_would_kill(tmp_path):
     argv = [sys.executable, "-c", DEFAULT_PIPE, "start", "--config", str(CONFIG)]
     with DaemonProc(tmp_path, *RELAXED, argv=argv) as d:
@@ -165,6 +168,7 @@ def full_disk(tmp_path):
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
+@pytest.mark.slow
 def test_full_disk_still_gives_the_trip_event_exit_on_fault_and_no_tmp_file(tmp_path, full_disk):
     with DaemonProc(tmp_path, *FALL, *RELAXED, "daemon.exit_on_fault=true", frdir=full_disk) as d:
         d.wait_socket()
@@ -224,6 +228,7 @@ sys.exit(NulRecorderPath(lc).run())
 """
 
 
+@pytest.mark.slow
 def test_a_recorder_failure_that_is_not_an_oserror_still_gives_trip_and_exit(tmp_path):
     argv = [sys.executable, "-c", NUL_AFTER_START, str(CONFIG)]
     with DaemonProc(tmp_path, *FALL, *RELAXED, "daemon.exit_on_fault=true", argv=argv) as d:
@@ -239,6 +244,7 @@ def test_a_recorder_failure_that_is_not_an_oserror_still_gives_trip_and_exit(tmp
 
 
 @pytest.mark.parametrize("kind", ["file", "under_a_file"])
+@pytest.mark.slow
 def test_a_bad_recorder_folder_is_refused_at_start(tmp_path, kind):
     f = tmp_path / "afile"
     f.write_text("x")
@@ -251,6 +257,7 @@ def test_a_bad_recorder_folder_is_refused_at_start(tmp_path, kind):
 
 
 # ============================================================================ 3. one daemon per card
+@pytest.mark.slow
 def test_a_second_start_beside_a_stopped_daemon_is_refused_and_leaves_its_socket(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -269,6 +276,7 @@ def test_a_second_start_beside_a_stopped_daemon_is_refused_and_leaves_its_socket
         assert d.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_a_killed_daemons_leftovers_do_not_block_a_new_start(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -375,6 +383,7 @@ BAD_LINES = {
 
 
 @pytest.mark.parametrize("name", list(BAD_LINES))
+@pytest.mark.slow
 def test_every_bad_line_gets_one_ok_false_line(shared, name):
     t0 = time.monotonic()
     reply = _one_reply(shared, BAD_LINES[name])
@@ -398,6 +407,7 @@ EXTRA_CASES = [(cmd, name, v) for cmd in FIELDS for name, v in (("int", 1), ("na
 
 @pytest.mark.parametrize("cmd,key,name,value", FIELD_CASES,
                          ids=[f"{c}-{k}-{n}" for c, k, n, _ in FIELD_CASES])
+@pytest.mark.slow
 def test_every_field_refuses_its_worst_values_naming_it(shared, cmd, key, name, value):
     reply = _one_reply(shared, json.dumps({"cmd": cmd, key: value}).encode() + b"\n")
     assert reply["error"].startswith(f"{key}:"), reply
@@ -577,6 +587,7 @@ def _stall_often(pid: int, seconds: float, stop: threading.Event) -> None:
         time.sleep(0.004)
 
 
+@pytest.mark.slow
 def test_sustained_overruns_trip_and_reset_is_refused_while_they_last(tmp_path):
     with DaemonProc(tmp_path, *RELAXED, "limits.max_overrun_fraction=0.12") as d:
         d.wait_socket()
@@ -686,6 +697,7 @@ def _start(tmp_path, *sets: str) -> subprocess.CompletedProcess:
     return pendctl(*args)
 
 
+@pytest.mark.slow
 def test_a_socket_in_a_missing_folder_is_one_line_and_nothing_is_left(tmp_path):
     folder = tmp_path / "no" / "such"
     one_line_exit_2(_start(tmp_path, f"daemon.socket={folder / 's.sock'}"), str(folder),
@@ -703,6 +715,7 @@ def test_only_the_default_runtime_folder_is_created(tmp_path):
     assert folder.is_dir()
 
 
+@pytest.mark.slow
 def test_a_socket_someone_else_answers_on_is_refused_and_left_alone(tmp_path):
     path = tmp_path / "s.sock"
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as other:

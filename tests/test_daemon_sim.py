@@ -120,6 +120,7 @@ def test_arms_holds_10s_with_flicks_then_pendctl_stop(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.slow
 def test_signal_is_a_controlled_stop(tmp_path, sig):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -129,6 +130,7 @@ def test_signal_is_a_controlled_stop(tmp_path, sig):
     assert_stopped_at_null(d, sig.name)
 
 
+@pytest.mark.slow
 def test_socket_is_owner_only_and_a_second_daemon_is_refused(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -193,6 +195,7 @@ def test_trip_latches_records_and_reset_rearms_only_inside_the_window(tmp_path):
 
 
 @pytest.mark.serial
+@pytest.mark.slow
 def test_exit_on_fault_exits_nonzero_at_null(tmp_path):
     with DaemonProc(tmp_path, "limits.stroke=0.06", "daemon.exit_on_fault=true", *RELAXED) as d:
         d.wait_socket()
@@ -289,6 +292,7 @@ sys.exit(Daemon(lc, backend=NotSimulated(lc.config)).run())
 """
 
 
+@pytest.mark.slow
 def test_flick_on_a_non_simulated_backend_is_refused_with_one_line(tmp_path):
     argv = [sys.executable, "-c", HARDWARE_STANDIN, str(CONFIG)]  # DaemonProc adds the --set pairs
     with DaemonProc(tmp_path, argv=argv) as d:
@@ -303,6 +307,7 @@ def test_flick_on_a_non_simulated_backend_is_refused_with_one_line(tmp_path):
         assert d.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_realtime_required_but_refused_is_one_line_exit_2_at_null(tmp_path):
     cpu = (os.cpu_count() or 1) + 7  # a CPU that does not exist: affinity is refused
     with DaemonProc(tmp_path, f"daemon.realtime.cpu={cpu}", "daemon.realtime.required=true") as d:

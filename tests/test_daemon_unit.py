@@ -75,6 +75,7 @@ def test_the_daemon_does_not_load_scipy_modules_it_never_uses():
     assert not heavy, heavy
 
 
+@pytest.mark.slow
 def test_the_lazy_fit_is_the_function_whichever_import_came_first():
     """The lazy names of pendctl.model must not be shadowed by a submodule of the same name
     (CI once found ``from pendctl.model import fit_first_order`` handing back a module)."""

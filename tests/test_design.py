@@ -99,6 +99,7 @@ def test_long_pendulum_config_is_redesigned_and_stable():
     np.testing.assert_allclose(Ad, long_.Ad)
 
 
+@pytest.mark.slow
 def test_design_json_has_the_promised_keys():
     out = subprocess.run([sys.executable, "-m", "pendctl", "design", "--config", str(CONFIG), "--json"],
                          capture_output=True, text=True, timeout=60, check=True)
@@ -111,6 +112,7 @@ def test_design_json_has_the_promised_keys():
     assert all(abs(complex(*z)) < 1 for z in doc["poles_closed"])
 
 
+@pytest.mark.slow
 def test_design_text_names_the_gain_units():
     out = subprocess.run([sys.executable, "-m", "pendctl", "design", "--config", str(CONFIG)],
                          capture_output=True, text=True, timeout=60, check=True)

@@ -144,6 +144,7 @@ def test_watchdog_nulls_the_dac_after_silence(simdaq):
     be.close()
 
 
+@pytest.mark.slow
 def test_dac_holds_after_a_kill_and_pendctl_safe_nulls_it(simdaq):
     sd = simdaq("--watchdog-ms", "60000")  # a bridge whose watchdog would not save us
     killer = (
@@ -166,6 +167,7 @@ def test_dac_holds_after_a_kill_and_pendctl_safe_nulls_it(simdaq):
     assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.003)
 
 
+@pytest.mark.slow
 def test_safe_works_over_a_link_too_slow_for_the_loop(simdaq):
     sd = simdaq()
     slow = sd.overrides("backend.pcl812.baudrate=9600", "backend.pcl812.check_baud=true")
@@ -180,6 +182,7 @@ def test_safe_works_over_a_link_too_slow_for_the_loop(simdaq):
     assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.003)
 
 
+@pytest.mark.slow
 def test_safe_fails_loudly_when_the_link_is_silent(simdaq):
     sd = simdaq("--silence")
     args = ["safe", "--config", str(BRIDGE)]
@@ -190,6 +193,7 @@ def test_safe_fails_loudly_when_the_link_is_silent(simdaq):
     assert r.stderr.count("\n") == 1 and "NOT" in r.stderr and "link_timeout" in r.stderr
 
 
+@pytest.mark.slow
 def test_faults_at_run_time(simdaq):
     sd = simdaq("--lockstep", "--watchdog-ms", "60000")
     cfg = load_config(BRIDGE, sd.overrides("backend.pcl812.drdy_poll_max=20")).config
@@ -220,6 +224,7 @@ def test_faults_at_run_time(simdaq):
     be.close()
 
 
+@pytest.mark.slow
 def test_calibrate_refuses_a_broken_wire(simdaq, tmp_path):
     sd = simdaq("--lockstep", "--break", "slider=-5")
     args = ["calibrate", "--config", str(BRIDGE), "--seconds", "0.1",
@@ -240,6 +245,7 @@ def test_simdaq_user_errors():
     assert r.returncode == 2 and "channel" in r.stderr
 
 
+@pytest.mark.slow
 def test_safe_on_the_sim_backend():
     r = run_cli("safe", "--config", str(CONFIG))
     assert r.returncode == 0 and "valve at null (5 V) via sim" in r.stdout
@@ -251,6 +257,7 @@ def test_missing_tty_is_one_line_exit_2(capsys):
     assert rc == 2 and err.count("\n") == 1 and "/dev/pts/nope" in err
 
 
+@pytest.mark.slow
 def test_sigint_exits_cleanly(simdaq):
     sd = simdaq()
     sd.proc.send_signal(signal.SIGINT)
@@ -259,6 +266,7 @@ def test_sigint_exits_cleanly(simdaq):
     assert not os.path.exists(sd.sock)  # the control socket is removed
 
 
+@pytest.mark.slow
 def test_corrupt_and_latency_flags(simdaq):
     from drivers.base import Backend, FrameCorrupt
 

@@ -310,6 +310,7 @@ def test_with_the_pendulum_fallen_the_supervisor_trips_and_the_slider_stops(kind
     ([FC + "coulomb.velocity_band=0"], "coulomb.velocity_band: got 0, expected a value in [1e-05, 10]"),
     ([FC + "dither.waveform=triangle"], "dither.waveform: got 'triangle', expected 'sine' or 'square'"),
 ])
+@pytest.mark.slow
 def test_a_bad_compensator_is_one_line_exit_2(sets, needle):
     r = subprocess.run([sys.executable, "-m", "pendctl", "check-config", "--config", str(CONFIG),
                         *(a for s in sets for a in ("--set", s))], capture_output=True, text=True,

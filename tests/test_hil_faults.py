@@ -133,6 +133,7 @@ def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     assert st["state"] == "RUNNING" or stall_trip(st, sd), st["trip"]  # (unless a stall tripped it)
 
 
+@pytest.mark.slow
 def test_upright_is_answered_after_the_controllers_next_read(hil):
     """The cause of the race above: simdaq stands the pendulum up between two of the
     controller's cycles, just before its next read, and answers only then."""
@@ -169,6 +170,7 @@ def test_upright_is_answered_after_the_controllers_next_read(hil):
 
 
 # ---------------------------------------------------------------------------- 3. wire break
+@pytest.mark.slow
 def test_angle_wire_break_trips_within_two_cycles(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)

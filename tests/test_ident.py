@@ -153,6 +153,7 @@ def test_a_trip_ends_an_experiment_with_the_null():
 
 
 @pytest.mark.parametrize("drive", ["first_order", "pneumatic"])
+@pytest.mark.slow
 def test_no_experiment_trips_a_stroke_limit_on_the_nominal_rig(drive):
     for name in ("drive", "friction", "steps", "swing"):
         cfg, run = run_experiment(name, f"rig.drive={drive}")
@@ -292,6 +293,7 @@ def test_identify_prints_the_table_the_design_and_writes_an_includable_fragment(
     assert np.allclose(json.loads(dj)["K"], doc["design"]["identified"]["K"], rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_write_never_overwrites_the_config_or_a_file_it_did_not_write(tmp_path, recordings, capsys):
     cfg_file = tmp_path / "lab.yaml"
     cfg_file.write_text(CONFIG.read_text())
@@ -371,6 +373,7 @@ def test_bad_data_is_one_line_naming_the_file_and_what_is_missing(tmp_path, bad,
     ("steps", ["ident.steps.amplitude_v=0.001"], "no excitation"),
     ("swing", ["rig.initial_angle=0.0"], "no swing"),
 ])
+@pytest.mark.slow
 def test_an_experiment_that_did_not_excite_is_refused(tmp_path, capsys, name, sets, why):
     cfg = load_config(CONFIG, [*simulated_rig_state(load_config(CONFIG).config, name), *sets]).config
     run = simulate_experiment(cfg, make_experiment(cfg, name))
@@ -379,6 +382,7 @@ def test_an_experiment_that_did_not_excite_is_refused(tmp_path, capsys, name, se
     assert why in one_line_2(capsys, "identify", str(path), "--config", str(CONFIG))
 
 
+@pytest.mark.slow
 def test_an_old_csv_still_reads_and_plots(tmp_path, recordings, capsys):
     _, drive = _rows(recordings["drive"])
     old = tmp_path / "old.csv"

@@ -32,6 +32,7 @@ def excite(d: DaemonProc, name: str, out, *extra: str, timeout: float = 120.0) -
                  timeout=timeout)
 
 
+@pytest.mark.slow
 def test_excite_without_a_terminal_or_yes_is_one_line_and_starts_nothing(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pendctl", "excite", "--config", str(CONFIG), "--experiment",
                         "drive", "--out", str(tmp_path / "x.csv"), "--socket", str(tmp_path / "none.sock")],
@@ -86,6 +87,7 @@ def test_daemon_end_to_end_excite_and_identify(tmp_path):
 
 
 @pytest.mark.serial
+@pytest.mark.slow
 def test_a_balancing_daemon_refuses_experiments_in_one_line(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -110,6 +112,7 @@ def _stream_header(sock_path: str, name: str) -> socket.socket:
 
 
 @pytest.mark.serial
+@pytest.mark.slow
 def test_a_client_gone_ends_the_experiment_at_the_null_and_one_at_a_time(tmp_path):
     """Real time: a second request is refused while one runs; closing the first (Ctrl-C on
     pendctl excite) ends it, IDLE at the null."""

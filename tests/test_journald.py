@@ -109,6 +109,7 @@ def test_a_long_value_is_one_datagram_with_its_length():
 
 @pytest.mark.skipif(os.path.exists(JOURNAL_SOCKET), reason="a journald runs here: the daemon would "
                     "log to it, not to the stderr this test reads")
+@pytest.mark.slow
 def test_a_daemon_under_journal_stream_prefixes_every_line_with_its_priority(tmp_path):
     """What `journalctl -u pendctl -p warning` selects: here a trip (<3>) and a refused reset (<4>)
     among the info lines (<6>). No journald socket on this machine: the daemon takes the prefix."""

@@ -200,6 +200,7 @@ def test_continuous_lqr_has_the_textbook_margins(cfg):
 
 
 @pytest.mark.parametrize("path", sorted(CONFIG.parent.glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.slow
 def test_every_shipped_controller_meets_the_margin_goal(path):
     # issue 9: on the loop as run, phase margin >= 50 deg and delay margin >= 20 ms
     cfg = load(path=path)

@@ -121,6 +121,7 @@ def served(tmp_path_factory):
         yield d, port
 
 
+@pytest.mark.slow
 def test_the_histograms_have_the_buckets_from_10_us_to_100_ms(served):
     _, port = served
     fams = scrape(port)
@@ -450,6 +451,7 @@ def test_the_library_missing_is_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("listen", ["localhost", "127.0.0.1:0", "127.0.0.1:70000", "'[zz]:9108'", "a b:1"])
+@pytest.mark.slow
 def test_a_bad_listen_is_one_line(listen):
     one_line_exit_2(pendctl("check-config", "--config", str(CONFIG), "--no-host-checks",
                             "--set", f"daemon.metrics.listen={listen}"), "daemon.metrics.listen")

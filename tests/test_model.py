@@ -70,6 +70,7 @@ def test_linearisation_matches_finite_difference_jacobian(inertia):
 
 @settings(max_examples=40, deadline=None)
 @given(m1=st.floats(0.5, 5), m2=st.floats(0.01, 0.5), L=st.floats(0.05, 1.0), b=st.floats(0, 200))
+@pytest.mark.slow
 def test_linearisation_matches_jacobian_for_any_plausible_plant(m1, m2, L, b):
     p = params(f"plant.m1={m1}", f"plant.m2={m2}", f"plant.L={L}", f"plant.b={b}")
     A, _, _ = linearise(p)

@@ -104,6 +104,7 @@ def test_the_csv_writer_interrupted_part_way_leaves_the_old_recording(tmp_path, 
 
 
 @pytest.mark.parametrize("name", ["plot.png", "plot.svg"])
+@pytest.mark.slow
 def test_a_figure_is_written_in_the_format_its_name_says(tmp_path, name):
     from pendctl.plotting import pyplot
 
@@ -117,6 +118,7 @@ def test_a_figure_is_written_in_the_format_its_name_says(tmp_path, name):
     assert leftovers(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_simulate_out_on_an_existing_file_replaces_it_whole(tmp_path):
     out = tmp_path / "sim.csv"
     out.write_text("an older run\n")

@@ -116,6 +116,7 @@ def test_friction_cannot_hide_a_loop_past_its_delay_margin():
 
 
 @pytest.mark.parametrize("dw", [0.5, -0.5])
+@pytest.mark.slow
 def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
     # The shipped controller (designed on (1)) on the two-chamber pneumatic drive: the angle
     # calms as on (1), and so does the valve (the pre-retune tuning calmed the angle as fast
@@ -151,6 +152,7 @@ def _modes(z: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
 FIG5_FLICK = 1.1  # rad/s: passes 10 deg on the long pendulum; 1.2 runs the slider past 0.23 m
 
 
+@pytest.mark.slow
 def test_fig5_long_pendulum_with_the_short_controller_rings_but_holds():
     # The controller (gain and Kalman filter) designed for L = 0.18 m runs on L = 0.36 m.
     # The stroke limit is widened to 0.23 m (20 mm before the end caps) so that a flick

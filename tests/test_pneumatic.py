@@ -310,6 +310,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_fixed_step_rk4_within_bounds_of_solve_ivp(name):
     """1 kHz holds of random commands, RK4 at the plant's own sub-steps against DOP853 at
     rtol 1e-11 on the full right-hand side (the spool integrated too, not solved exactly)."""
@@ -366,6 +367,7 @@ def test_pneumatic_small_signal_fit_is_the_papers_drive_within_25_percent():
     assert np.all(rec.pa > 0) and np.all(rec.pb > 0)
 
 
+@pytest.mark.slow
 def test_supply_pressure_stiffens_the_air_spring_and_raises_the_pressure_gain():
     """Higher supply: shorter tau (the air spring stiffens with pressure) in the loop hold, and
     a larger blocked-carriage pressure gain K; the loop's K (set by volumetric flow through
@@ -391,6 +393,7 @@ def test_large_commands_saturate_flow_and_pressure():
     assert blocked == pytest.approx(PN.supply_pressure, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_calibrate_finds_dead_volume_and_fine_region_for_a_target():
     p = frictionless()
     pn, fit = calibrate(p, replace(PN, fine_region=0.1, dead_volume_a=20e-6, dead_volume_b=20e-6))

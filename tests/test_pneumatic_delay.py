@@ -33,6 +33,7 @@ def _valve_after(sets: list[str], flick: float = 0.5, duration: float = 4.0, aft
     return r, v[t >= after]
 
 
+@pytest.mark.slow
 def test_pneumatic_with_5_ms_delay_chatters_unbounded_and_is_quiet_with_output_limit():
     """The reported case: 5 ms of I/O delay, a 0.5 rad/s flick. Unbounded, the valve swings
     rail to rail (the valve_chatter trip stops it; with the trip off it runs on); bounded to
@@ -81,6 +82,7 @@ def test_output_limit_null_leaves_the_command_bit_identical():
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "5.5", "abc"])
+@pytest.mark.slow
 def test_output_limit_bad_values_are_one_line(value):
     r = subprocess.run([sys.executable, "-m", "pendctl", "check-config", "--config", str(CONFIG),
                         "--set", f"controller.output_limit={value}"],

@@ -39,6 +39,7 @@ FLICK = [(2.0, 0.5)]
 
 
 # ---------------------------------------------------------------------- truth vs design
+@pytest.mark.slow
 def test_set_rig_K_changes_the_truth_only():
     nominal, mismatched = load(), load("rig.K=1.43e5")
     c0, c1 = ControlCycle(nominal), ControlCycle(mismatched)
@@ -78,6 +79,7 @@ def test_rig_friction_keys_not_given_stay_the_designs():
 @pytest.mark.parametrize("old,new", [("seed=3", "rig.seed"), ("noise.angle=0", "rig.sensors.<channel>.noise"),
                                      ("max_step_s=1e-4", "rig.max_step_s"),
                                      ("initial_angle=0.1", "rig.initial_angle")])
+@pytest.mark.slow
 def test_a_moved_backend_sim_key_is_one_line_naming_its_new_place(old, new):
     r = subprocess.run([sys.executable, "-m", "pendctl", "check-config", "--config", str(CONFIG),
                         "--no-host-checks", "--set", f"backend.sim.{old}"],
@@ -110,6 +112,7 @@ def _numeric_leaves(model, prefix="rig."):
             yield f"{prefix}{name}", base, metas
 
 
+@pytest.mark.slow
 def test_every_numeric_rig_key_has_a_physical_range_and_refuses_past_it():
     """Optional keys included (the schema-wide walk sees only the non-optional ones)."""
     leaves = list(_numeric_leaves(RigConfig))

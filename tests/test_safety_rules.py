@@ -853,6 +853,7 @@ def test_loop_exit_confirms_the_null_with_safe_before_close(daemon_in_process):
     assert ev["stopped"]["valve_v"] == be.null and ev["stopped"]["sim_valve_v"] == be.null
 
 
+@pytest.mark.slow
 def test_loop_exit_null_failure_is_reported_and_close_still_runs(daemon_in_process):
     d, be, log = daemon_in_process()
     be.fail_safe = LinkLost("gone")
@@ -873,6 +874,7 @@ def test_loop_exit_after_a_trip_with_exit_on_fault_leaves_the_valve_at_null(daem
     assert be.written and all(abs(v - be.null) <= LSB / 2 for v in be.written)  # tripped at once
 
 
+@pytest.mark.slow
 def test_a_trip_without_exit_on_fault_is_reported_as_held_and_a_broken_recorder_does_not_stop_it(
         daemon_in_process, tmp_path):
     blocker = tmp_path / "a-file"
@@ -888,6 +890,7 @@ def test_a_trip_without_exit_on_fault_is_reported_as_held_and_a_broken_recorder_
     assert be.rig.valve_v == be.null
 
 
+@pytest.mark.slow
 def test_the_daemon_gives_back_the_signal_handlers_it_took(daemon_in_process):
     import signal
 
@@ -897,6 +900,7 @@ def test_the_daemon_gives_back_the_signal_handlers_it_took(daemon_in_process):
     assert {s: signal.getsignal(s) for s in before} == before
 
 
+@pytest.mark.slow
 def test_systemd_is_told_why_the_daemon_stops(daemon_in_process, tmp_path, monkeypatch):
     import socket
 
@@ -940,6 +944,7 @@ def test_a_backend_that_cannot_confirm_the_null_on_open_stops_the_start_with_one
     assert e.value is missing  # a user's error already says what is wrong: passed on as it is
 
 
+@pytest.mark.slow
 def test_a_crash_in_the_loop_still_nulls_and_closes_on_the_way_out(daemon_in_process):
     d, be, log = daemon_in_process()
     be.on_read = lambda n: (_ for _ in ()).throw(RuntimeError("bug")) if n == 5 else None

@@ -75,6 +75,7 @@ def test_save_renders_a_frame_with_traces_states_and_the_trip(tripped, tmp_path)
     assert pixels_near(img, TRIP_COLOUR, 30) > 100  # the trip's line and its reason
 
 
+@pytest.mark.slow
 def test_without_a_display_it_says_so_in_one_line(tripped):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     r = subprocess.run([sys.executable, "-m", "pendctl", "scope", "--socket", tripped.sock],
@@ -85,10 +86,12 @@ def test_without_a_display_it_says_so_in_one_line(tripped):
 @pytest.mark.parametrize("args,needle", [(["--window", "0"], "--window"), (["--window", "nan"], "--window"),
                                          (["--duration", "-1"], "--duration"),
                                          (["--save", "/no/such/folder/f.png"], "--save")])
+@pytest.mark.slow
 def test_bad_flags_are_one_line(args, needle, tmp_path):
     one_line_exit_2(pendctl("scope", "--socket", str(tmp_path / "s.sock"), *args), needle)
 
 
+@pytest.mark.slow
 def test_no_daemon_is_one_line(tmp_path):
     one_line_exit_2(pendctl("scope", "--socket", str(tmp_path / "s.sock"), "--save", str(tmp_path / "f.png")),
                     "no daemon running")
@@ -158,6 +161,7 @@ def _gui_reason() -> str:
 
 @pytest.mark.skipif(bool(_gui_reason()), reason=_gui_reason() or "-")
 @pytest.mark.serial
+@pytest.mark.slow
 def test_the_window_under_xvfb_draws_the_traces(tripped, tmp_path):
     from PIL import ImageGrab
 
@@ -195,6 +199,7 @@ def test_the_window_under_xvfb_draws_the_traces(tripped, tmp_path):
 
 
 @pytest.mark.skipif(bool(_gui_reason()), reason=_gui_reason() or "-")
+@pytest.mark.slow
 def test_an_empty_x_screen_has_none_of_the_trace_colours():
     """What the window test rests on: the colours it counts come from the scope, not the screen."""
     from PIL import ImageGrab

@@ -75,6 +75,7 @@ def test_on_a_held_slider_the_loop_builds_the_predicted_force_per_degree(sets):
     assert rate == pytest.approx(w0, rel=0.03)
 
 
+@pytest.mark.slow
 def test_the_cycle_scales_with_the_breakaway_and_shrinks_with_the_angle_gain():
     cfg = load()
     base = stuck_phase(cfg, design(cfg))

@@ -119,6 +119,7 @@ def test_a_signal_this_platform_cannot_catch_is_skipped_and_the_rest_still_handl
             signal.signal(s, h)
 
 
+@pytest.mark.slow
 def test_xfsz_delivered_at_its_default_action_stops_the_daemon_at_the_null(daemon_in_process, dispositions):
     """End to end in process: a signal the kernel would kill with is a controlled stop."""
     signal.signal(SIGXFSZ, signal.SIG_DFL)
@@ -156,6 +157,7 @@ def test_trip_marks_keep_exactly_the_last_max_trip_marks_in_order(daemon_in_proc
     assert len(d.trip_marks) == MAX_TRIP_MARKS and d.trip_marks[0] == (8, 2.0, "r8")
 
 
+@pytest.mark.slow
 def test_the_flight_recording_is_given_the_trip_marks_it_falls_on(daemon_in_process):
     d, be, _ = daemon_in_process(stop_after=400)
     be.fail_read[300] = ConversionTimeout("DRDY stuck")
@@ -167,6 +169,7 @@ def test_the_flight_recording_is_given_the_trip_marks_it_falls_on(daemon_in_proc
 
 
 # ============================================================================ a failing recorder
+@pytest.mark.slow
 def test_recorder_failure_fields_are_the_folder_and_the_oss_words_truncated_to_200(
         daemon_in_process, tmp_path):
     blocker = tmp_path / "a-file"
@@ -181,6 +184,7 @@ def test_recorder_failure_fields_are_the_folder_and_the_oss_words_truncated_to_2
     assert failed["error"] == "Not a directory" and failed["trip"] == 1
 
 
+@pytest.mark.slow
 def test_a_recorder_that_fails_with_a_bug_is_reported_with_its_repr_truncated_to_200(daemon_in_process):
     # a bug, not the disk: no OS words to give, so the exception's repr; fault injected by
     # replacing dump (no real input makes the recorder raise this)
@@ -210,6 +214,7 @@ def test_a_recorder_that_fails_with_a_bug_is_reported_with_its_repr_truncated_to
 
 
 # ============================================================================ free run
+@pytest.mark.slow
 def test_free_run_is_warned_about_after_the_start_and_only_with_free_run(daemon_in_process):
     d, _, log = daemon_in_process()  # the fixture runs free
     assert d.run() == 0

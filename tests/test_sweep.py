@@ -86,6 +86,7 @@ def test_samples_are_uniform_in_range_and_repeat_with_the_seed(cfg):
 
 
 # ---------------------------------------------------------------------- a real sweep
+@pytest.mark.slow
 def test_small_sweep_writes_csv_and_json(tmp_path):
     r = pendctl(*small_sweep(tmp_path, "--metric", "settle_s", "--json", "--workers", "2"))
     assert r.returncode == 0, r.stderr
@@ -114,6 +115,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 @pytest.mark.parametrize("study", ["grid", "samples"])
+@pytest.mark.slow
 def test_plot_writes_a_png_map(tmp_path, study):
     """A grid's heat map, and --samples N random draws' scatter (their CSV: N rows in range)."""
     pytest.importorskip("matplotlib", reason="--plot needs the plot extra (matplotlib)")
@@ -149,6 +151,7 @@ def pendctl_without(modules: tuple[str, ...], *args: str) -> subprocess.Complete
                           env=ENV, timeout=120)
 
 
+@pytest.mark.slow
 def test_plot_without_matplotlib_is_refused_before_any_case_runs(tmp_path):
     r = pendctl_without(("matplotlib",), *small_sweep(tmp_path, "--plot", str(tmp_path / "m.png")))
     assert r.returncode == 2
@@ -157,6 +160,7 @@ def test_plot_without_matplotlib_is_refused_before_any_case_runs(tmp_path):
 
 
 @pytest.mark.parametrize("engine", ["one", "batch"])
+@pytest.mark.slow
 def test_every_case_is_the_fixed_controller_through_the_one_path(tmp_path, engine):
     """A row is simulate() of the case's config with the base config's controller: not a redesign."""
     assert main(small_sweep(tmp_path, "--workers", "1", "--engine", engine)) == 0
@@ -297,6 +301,7 @@ def test_argparse_refusals_are_one_line_too():
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 def test_too_many_panels_is_refused_before_running(tmp_path, capsys):
     args = ["sweep", "--config", str(CONFIG), "--vary", f"{K}=x0.7:1.3:2", "--vary", f"{TAU}=0.1:0.2:2",
             "--vary", "rig.b=10:100:7", "--vary", "rig.m2=0.05:0.07:7", "--duration", "0.5",
@@ -305,6 +310,7 @@ def test_too_many_panels_is_refused_before_running(tmp_path, capsys):
     assert "49 panels" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_missing_dask_names_the_extra(tmp_path):
     r = pendctl_without(("distributed", "dask"), *small_sweep(tmp_path, "--scheduler", "tcp://127.0.0.1:8786"))
     assert r.returncode == 2
@@ -370,6 +376,7 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(tmp_path):
         assert not Path(f"/proc/{w}").exists() or "Z" in Path(f"/proc/{w}/stat").read_text().split()[2]
 
 
+@pytest.mark.slow
 def test_an_interrupt_with_chunks_still_queued_leaves_no_thread_traceback(monkeypatch):
     """CI once printed "Exception in thread" above the one line: the pool's manager thread
     saw a worker die before the shutdown woke it, and marked an already-cancelled future
@@ -422,6 +429,7 @@ def test_ctrl_c_while_the_commands_load_is_exit_130_without_a_traceback(monkeypa
     assert capsys.readouterr().err == ""
 
 
+@pytest.mark.slow
 def test_progress_bar_only_on_a_terminal(tmp_path):
     master, slave = pty.openpty()
     p = subprocess.Popen([sys.executable, "-m", "pendctl", *small_sweep(tmp_path, "--workers", "1")],
@@ -515,6 +523,7 @@ def test_batch_is_the_one_path_with_the_feedback_bounded():
     assert seen["held"] >= 3 and seen["fell"] >= 3, seen  # the bound binds: some cases lose it
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_through_pressure_and_rail_trips():
     seen = _batch_against_one_path([], ["rig.chamber_mean_pressure=0:8.2e5:5",
                                         "rig.sensors.angle.offset=0:4.97:3"], flicks=((0.7, 0.6),))
@@ -523,6 +532,7 @@ def test_batch_is_the_one_path_through_pressure_and_rail_trips():
     assert seen["pressure"] >= 2 and seen["sensor_rail"] >= 1 and seen["never_armed"] >= 3, seen
 
 
+@pytest.mark.slow
 def test_the_pneumatic_drive_runs_on_the_one_path_and_says_so(tmp_path):
     r = pendctl("sweep", "--config", str(CONFIG), "--set", "rig.drive=pneumatic", "--vary",
                 "rig.delay_s=0:0.01:2", "--duration", "1", "--out", str(tmp_path / "s.csv"), "--json")
@@ -533,6 +543,7 @@ def test_the_pneumatic_drive_runs_on_the_one_path_and_says_so(tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["coulomb", "dither", "knocker"])
+@pytest.mark.slow
 def test_a_friction_compensator_runs_on_the_one_path_and_says_so(tmp_path, kind):
     r = pendctl("sweep", "--config", str(CONFIG), "--set", f"controller.friction_compensation.kind={kind}",
                 "--vary", "rig.delay_s=0:0.01:2", "--duration", "1", "--out", str(tmp_path / "s.csv"),
@@ -568,6 +579,7 @@ def test_a_run_calm_only_in_its_last_second_is_measured_as_never_calm():
     assert f["valve_hf_share"] > 0.99
 
 
+@pytest.mark.slow
 def test_batch_tasks_are_sized_by_the_memory_their_histories_take():
     from pendctl.study.batch import MIN_GROUP
     from pendctl.study.executors import MAX_BATCH, MAX_BATCH_BYTES, batch_cap, chunked
