@@ -43,6 +43,9 @@ from tests.hil import (
 STROKE = 0.2  # limits.stroke in config/hil.yaml [m]
 MAX_LATENCY_S = 0.150  # limits.max_latency_ms
 MAX_BAD = 3  # limits.max_corrupt_frames
+# the real-time tests run alone under pytest-xdist (tests/conftest.py): their bounds are wall
+# clock, measured with the machine's other core free for simdaq and the relay
+REALTIME = pytest.mark.serial
 
 
 @pytest.fixture
@@ -64,6 +67,8 @@ def valve_holds_null(sd, rec, after_row) -> None:
 
 
 # ---------------------------------------------------------------------------- 2. stroke limit
+@REALTIME
+@pytest.mark.slow
 def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     """In real time (not lock step): a person stands the pendulum up and resets while the
     valve is at its null; in lock step the rig would fall in the simulated seconds a reset takes."""
@@ -134,6 +139,7 @@ def test_stroke_limit_trips_within_a_cycle_and_reset_rearms_in_the_window(hil):
     assert st["state"] == "RUNNING" or stall_trip(st, sd), st["trip"]  # (unless a stall tripped it)
 
 
+@pytest.mark.slow
 def test_upright_is_answered_after_the_controllers_next_read(hil):
     """The cause of the race above: simdaq stands the pendulum up between two of the
     controller's cycles, just before its next read, and answers only then."""
@@ -170,6 +176,7 @@ def test_upright_is_answered_after_the_controllers_next_read(hil):
 
 
 # ---------------------------------------------------------------------------- 3. wire break
+@pytest.mark.slow
 def test_angle_wire_break_trips_within_two_cycles(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)
@@ -190,6 +197,7 @@ def test_angle_wire_break_trips_within_two_cycles(hil):
 PNEUMATIC_5MS = ("--set", "rig.drive=pneumatic", "--set", "rig.delay_s=0.005")  # simdaq's truth
 
 
+@pytest.mark.slow
 def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(hil):
     """The truth the daemon has not met before: the pneumatic drive with 5 ms of I/O delay. The
     plain LQR (the controller before issue 18, tests/conftest.PLAIN, set on the daemon's side)
@@ -217,6 +225,7 @@ def test_a_loop_slamming_the_valve_on_a_delayed_pneumatic_rig_trips_at_the_null(
     assert at_null(sd.truth()["valve_v"])
 
 
+@pytest.mark.slow
 def test_the_shipped_controller_holds_the_delayed_pneumatic_rig_after_the_same_flick(hil):
     """Issue 18's goal across the process boundary: the same simdaq truth (pneumatic, 5 ms) and
     the same flick, the daemon on config/hil.yaml as shipped (stick compensation, the chatter
@@ -257,6 +266,7 @@ def test_the_shipped_controller_holds_the_delayed_pneumatic_rig_after_the_same_f
 
 
 # ---------------------------------------------------------------------------- 4. DRDY stuck
+@pytest.mark.slow
 def test_drdy_stuck_is_a_typed_timeout_a_trip_and_no_hang(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)
@@ -322,6 +332,8 @@ def stop_without_link(d) -> None:
     assert ev and ev[0]["reason"] == "link_lost", ev
 
 
+@REALTIME
+@pytest.mark.slow
 def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(hil):
     sd, d = hil.running(watchdog_ms=WATCHDOG_S * 1e3)
     settle()
@@ -347,6 +359,8 @@ def test_link_silent_daemon_trips_after_its_count_and_the_bridge_watchdog_nulls(
     assert at_null(sd.truth()["valve_v"])
 
 
+@REALTIME
+@pytest.mark.slow
 def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
     relay = hil.relay()  # a null-modem cable between two ptys
     sd = hil.simdaq(link=relay.a, watchdog_ms=WATCHDOG_S * 1e3)
@@ -373,6 +387,8 @@ def test_cable_pulled_daemon_trips_and_the_bridge_watchdog_nulls(hil):
     stop_without_link(d)
 
 
+@REALTIME
+@pytest.mark.slow
 def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
     """CI once saw simdaq die of EIO in the cable test: the cable was pulled between a request
     and its reply. Here the reply waits 3 s (--latency-ms) and the cable is pulled 1 s in:
@@ -398,6 +414,8 @@ def test_a_reply_into_a_pulled_cable_is_lost_and_simdaq_runs_on(hil):
     assert sd.ctl(cmd="truth")["valve_v"] == pytest.approx(5.0, abs=0.01)  # still answering
 
 
+@REALTIME
+@pytest.mark.slow
 def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
     sd, d = hil.running()
     settle()
@@ -413,6 +431,8 @@ def test_simdaq_killed_daemon_trips_and_stops_cleanly(hil):
 
 
 # ---------------------------------------------------------------------------- 6. SIGKILL
+@REALTIME
+@pytest.mark.slow
 def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
     sd, d = hil.running(watchdog_ms=60000)  # a card without a watchdog, as the PCL-812PG is
     settle()
@@ -448,6 +468,8 @@ def test_daemon_sigkill_dac_holds_then_pendctl_safe_nulls(hil):
 SHORT_STALL_S = 0.02  # far under the latency limit and the watchdog
 
 
+@REALTIME
+@pytest.mark.slow
 def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
     sd, d = hil.running(watchdog_ms=250)
     settle()
@@ -502,6 +524,7 @@ def test_stall_longer_than_the_limit_trips_a_shorter_one_does_not(hil):
 
 
 # ---------------------------------------------------------------------------- 8. corrupt replies
+@pytest.mark.slow
 def test_corrupt_replies_counted_tolerated_then_a_trip(hil):
     sd, d = hil.lockstep()
     sd.wait_sim(1.0)

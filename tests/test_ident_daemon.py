@@ -32,6 +32,7 @@ def excite(d: DaemonProc, name: str, out, *extra: str, timeout: float = 120.0) -
                  timeout=timeout)
 
 
+@pytest.mark.slow
 def test_excite_without_a_terminal_or_yes_is_one_line_and_starts_nothing(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pendctl", "excite", "--config", str(CONFIG), "--experiment",
                         "drive", "--out", str(tmp_path / "x.csv"), "--socket", str(tmp_path / "none.sock")],
@@ -49,6 +50,8 @@ def test_the_excite_request_checks_its_field():
         assert check({"cmd": "excite", "experiment": bad})[1].startswith("experiment: got "), bad
 
 
+@pytest.mark.slow
+@pytest.mark.serial
 def test_daemon_end_to_end_excite_and_identify(tmp_path):
     """pendctl start (lock step, free run, bring-up), every experiment excited, identified. The
     simulated rod hangs swinging from 0.1 rad (no pivot friction keeps it swinging)."""
@@ -83,6 +86,8 @@ def test_daemon_end_to_end_excite_and_identify(tmp_path):
         assert "Traceback" not in d.stderr()
 
 
+@pytest.mark.serial
+@pytest.mark.slow
 def test_a_balancing_daemon_refuses_experiments_in_one_line(tmp_path):
     with DaemonProc(tmp_path, *RELAXED) as d:
         d.wait_socket()
@@ -106,6 +111,8 @@ def _stream_header(sock_path: str, name: str) -> socket.socket:
     return s
 
 
+@pytest.mark.serial
+@pytest.mark.slow
 def test_a_client_gone_ends_the_experiment_at_the_null_and_one_at_a_time(tmp_path):
     """Real time: a second request is refused while one runs; closing the first (Ctrl-C on
     pendctl excite) ends it, IDLE at the null."""
@@ -137,6 +144,7 @@ def hil(tmp_path, request):
 HIL_SIMDAQ = ("--set", "rig.rod=down")  # the simulated card's rig: the rod turned down
 
 
+@pytest.mark.slow
 def test_hil_steps_identify_as_on_the_card(hil, tmp_path):
     """The steps experiment over the serial bridge to simdaq (lock step), identified."""
     sd = hil.simdaq(*HIL_SIMDAQ, lockstep=True, watchdog_ms=5000)
@@ -154,6 +162,8 @@ def test_hil_steps_identify_as_on_the_card(hil, tmp_path):
     assert at_null(sd.truth()["valve_v"])
 
 
+@pytest.mark.slow
+@pytest.mark.serial
 def test_hil_a_wire_break_during_an_experiment_ends_it_with_the_null(hil, tmp_path):
     sd = hil.simdaq(*HIL_SIMDAQ)
     d = hil.daemon(sd.path, "ident.bring_up=true", "ident.drive.duration_s=20")

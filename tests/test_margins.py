@@ -131,6 +131,7 @@ def test_gain_margins_are_where_the_eigenvalues_cross_the_unit_circle(overrides,
 
 @pytest.mark.parametrize("overrides,path", VARIANTS, ids=IDS)
 @pytest.mark.parametrize("which", ["as_run", "full_state"])
+@pytest.mark.slow
 def test_delay_margin_is_where_a_delayed_loop_goes_unstable(overrides, path, which):
     cfg, r = _setup(overrides, path)
     T = 1 / r.rate_hz
@@ -199,6 +200,7 @@ def test_continuous_lqr_has_the_textbook_margins(cfg):
 
 
 @pytest.mark.parametrize("path", sorted(CONFIG.parent.glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.slow
 def test_every_shipped_controller_meets_the_margin_goal(path):
     # issue 9: on the loop as run, phase margin >= 50 deg and delay margin >= 20 ms
     cfg = load(path=path)
@@ -224,6 +226,7 @@ def _pendctl(*args: str, pre: str = "pass") -> subprocess.CompletedProcess:
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_design_prints_and_serialises_the_margins():
     out = _pendctl("design", "--config", str(CONFIG))
     assert out.returncode == 0, out.stderr
@@ -243,6 +246,7 @@ def test_design_prints_and_serialises_the_margins():
         assert m[side]["eigen_check"]["agree"] is True
 
 
+@pytest.mark.slow
 def test_design_plot_writes_bode_and_nyquist(tmp_path):
     png = tmp_path / "bode.png"
     out = _pendctl("design", "--config", str(CONFIG), "--plot", str(png))
@@ -250,6 +254,7 @@ def test_design_plot_writes_bode_and_nyquist(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 30_000
 
 
+@pytest.mark.slow
 def test_design_plot_without_matplotlib_is_one_line(tmp_path):
     out = _pendctl("design", "--config", str(CONFIG), "--plot", str(tmp_path / "x.png"),
                    pre="sys.modules['matplotlib'] = None")

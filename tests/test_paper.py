@@ -98,6 +98,7 @@ def test_stick_friction_settles_with_a_quiet_valve(coulomb):
     assert s["valve_std_v"] < VALVE_STD_MAX_V, s
 
 
+@pytest.mark.slow
 def test_friction_cannot_hide_a_loop_past_its_delay_margin():
     # Add whole samples of delay before the valve: within the delay margin the loop holds with
     # a quiet valve; one sample past it (where the eigenvalues say) the linear loop is unstable.
@@ -149,6 +150,7 @@ def _band(x: np.ndarray, period: float, lo: float, hi: float) -> tuple[float, fl
 
 
 @pytest.mark.parametrize("dw", [0.5, -0.5])
+@pytest.mark.slow
 def test_fig4_on_the_pneumatic_rig_is_calm_with_a_quiet_valve(dw):
     # The shipped controller (designed on (1)) on the two-chamber pneumatic drive: the angle
     # calms as on (1), and so does the valve (the pre-retune tuning calmed the angle as fast
@@ -193,6 +195,7 @@ def _modes(z: np.ndarray, rate: float) -> tuple[np.ndarray, np.ndarray]:
 FIG5_FLICK = 1.1  # rad/s: passes 10 deg on the long pendulum; 1.2 runs the slider past 0.23 m
 
 
+@pytest.mark.slow
 def test_fig5_long_pendulum_with_the_short_controller_rings_but_holds():
     # The controller (gain and Kalman filter) designed for L = 0.18 m runs on L = 0.36 m.
     # The stroke limit is widened to 0.23 m (20 mm before the end caps) so that a flick

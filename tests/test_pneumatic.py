@@ -342,6 +342,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_fixed_step_rk4_within_bounds_of_solve_ivp(name):
     """1 kHz holds of random commands, RK4 at the plant's own sub-steps against DOP853 at
     rtol 1e-11 on the full right-hand side (the spool integrated too, not solved exactly)."""
@@ -406,6 +407,7 @@ def test_pneumatic_small_signal_fit_is_the_papers_drive_at_the_null():
     assert np.all(rec.pa > 0) and np.all(rec.pb > 0)
 
 
+@pytest.mark.slow
 def test_supply_pressure_stiffens_the_air_spring_and_raises_the_pressure_gain():
     """Higher supply: shorter tau (the air spring stiffens with pressure) in the loop hold, and
     a larger blocked-carriage pressure gain K; the loop's K (set by volumetric flow through
@@ -432,6 +434,7 @@ def test_large_commands_saturate_flow_and_pressure():
     assert 0.99 * PN.supply_pressure < blocked < PN.supply_pressure  # measured: 5.96e5 Pa
 
 
+@pytest.mark.slow
 def test_calibrate_finds_dead_volume_and_flow_scale_for_a_target():
     p = frictionless()
     pn, fit = calibrate(p, replace(PN, flow_scale=0.4, dead_volume_a=20e-6, dead_volume_b=20e-6))
@@ -476,6 +479,7 @@ def _closed_loop(rate: float, cls=PneumaticPlant, overrides: tuple[str, ...] = (
     return simulate(cfg, 3.0, [(0.2, 0.5)], backend=SimBackend(cfg, rig=rig, mode="lockstep"))
 
 
+@pytest.mark.slow
 def test_closed_loop_on_the_pneumatic_rig_within_1e4_rad_of_solve_ivp():
     """The shipped controller at 1 kHz through pendctl.simulate on a rig whose plant is the
     pneumatic drive, against the same rig with the reference integrator (friction off,
@@ -486,6 +490,7 @@ def test_closed_loop_on_the_pneumatic_rig_within_1e4_rad_of_solve_ivp():
     assert err.max() < 1e-4, err.max()
 
 
+@pytest.mark.slow
 def test_bang_bang_valve_record_replayed_within_bounds_of_solve_ivp():
     """At 200 Hz the pre-retune loop limit-cycles on this rig with the valve slamming 0-10 V
     (a closed-loop comparison there measures the loop's sensitivity, an A/D step flipping,

@@ -42,6 +42,7 @@ NO_GOV = "controller.governor.enabled=false"
     ([*PLAIN, "rig.drive=pneumatic"], (2.0, 5.0, 10.0), 0.75, 1.20),
     ([NO_GOV, "controller.friction_compensation.kind=stick"], (2.0, 5.0, 10.0), 0.68, 1.12),
 ], ids=["plain", "filtered-derivative", "input_max-0.6", "angle-weight-x2", "pneumatic", "stick"])
+@pytest.mark.slow
 def test_the_prediction_is_the_residual_the_rig_shows(sets, fcs, lo, hi):
     for fc in fcs:
         ratio = measured_deg(sets, fc) / predicted_deg(sets, fc)
@@ -81,6 +82,7 @@ def test_on_a_held_slider_the_loop_builds_the_predicted_force_per_degree(sets):
     assert rate == pytest.approx(w0, rel=0.03)
 
 
+@pytest.mark.slow
 def test_the_cycle_scales_with_the_breakaway_and_shrinks_with_the_angle_gain():
     """On plain LQR (PLAIN; the shipped stick kind since issue 18 is the boosted case below)."""
     cfg = load(*PLAIN)
@@ -126,6 +128,7 @@ def _design(*sets: str, json_out: bool = False) -> subprocess.CompletedProcess:
     return subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=60)
 
 
+@pytest.mark.slow
 def test_pendctl_design_prints_and_serialises_the_prediction():
     """Plain LQR's prediction (PLAIN: the shipped stick kind adds its boost, stick_boost 1)."""
     r = _design(*PLAIN, "plant.friction.static=6.0", json_out=True)
@@ -150,6 +153,7 @@ def test_pendctl_design_prints_and_serialises_the_prediction():
     (["plant.friction.static=400"], "passes limits.angle 20.1 deg before the slider breaks away"),
     (["controller.friction_compensation.kind=stick"], "kind stick's pull-back is not in it"),
 ])
+@pytest.mark.slow
 def test_pendctl_design_says_where_the_prediction_does_not_hold(sets, says, capsys):
     """In this process (the same main() the command runs; the process boundary is tested above)."""
     assert main(["design", "--config", str(CONFIG), *(a for s in sets for a in ("--set", s))]) == 0

@@ -87,6 +87,7 @@ def test_samples_are_uniform_in_range_and_repeat_with_the_seed(cfg):
 
 
 # ---------------------------------------------------------------------- a real sweep
+@pytest.mark.slow
 def test_small_sweep_writes_csv_and_json(tmp_path):
     r = pendctl(*small_sweep(tmp_path, "--metric", "settle_s", "--json", "--workers", "2"))
     assert r.returncode == 0, r.stderr
@@ -115,6 +116,7 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 @pytest.mark.parametrize("study", ["grid", "samples"])
+@pytest.mark.slow
 def test_plot_writes_a_png_map(tmp_path, study):
     """A grid's heat map, and --samples N random draws' scatter (their CSV: N rows in range)."""
     pytest.importorskip("matplotlib", reason="--plot needs the plot extra (matplotlib)")
@@ -150,6 +152,7 @@ def pendctl_without(modules: tuple[str, ...], *args: str) -> subprocess.Complete
                           env=ENV, timeout=120)
 
 
+@pytest.mark.slow
 def test_plot_without_matplotlib_is_refused_before_any_case_runs(tmp_path):
     r = pendctl_without(("matplotlib",), *small_sweep(tmp_path, "--plot", str(tmp_path / "m.png")))
     assert r.returncode == 2
@@ -158,6 +161,7 @@ def test_plot_without_matplotlib_is_refused_before_any_case_runs(tmp_path):
 
 
 @pytest.mark.parametrize("engine", ["one", "batch"])
+@pytest.mark.slow
 def test_every_case_is_the_fixed_controller_through_the_one_path(tmp_path, engine):
     """A row is simulate() of the case's config with the base config's controller: not a redesign."""
     assert main(small_sweep(tmp_path, "--workers", "1", "--engine", engine)) == 0
@@ -199,6 +203,7 @@ def _csv_without_engine(path: Path) -> list[list[str]]:
     return [header[:-1], *(r[:-1] for r in rows)]
 
 
+@pytest.mark.slow
 def test_a_local_cluster_gives_the_local_results_case_by_case(tmp_path):
     distributed = pytest.importorskip("distributed")
     local, dask, one = tmp_path / "local", tmp_path / "dask", tmp_path / "one"
@@ -300,6 +305,7 @@ def test_hostile_flags_are_one_line_exit_2(tmp_path, capsys, flags, needle):
     assert len(err.strip().splitlines()) == 1 and needle in err, err
 
 
+@pytest.mark.slow
 def test_argparse_refusals_are_one_line_too():
     for bad in (["--samples", "1e9"], ["--metric", "nope"], ["--workers", "many"]):
         r = pendctl("sweep", "--config", str(CONFIG), "--vary", f"{K}=x0.7:1.3:2", "--out", "/tmp/x.csv",
@@ -307,6 +313,7 @@ def test_argparse_refusals_are_one_line_too():
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 def test_too_many_panels_is_refused_before_running(tmp_path, capsys):
     args = ["sweep", "--config", str(CONFIG), "--vary", f"{K}=x0.7:1.3:2", "--vary", f"{TAU}=0.1:0.2:2",
             "--vary", "rig.b=10:100:7", "--vary", "rig.m2=0.05:0.07:7", "--duration", "0.5",
@@ -315,6 +322,7 @@ def test_too_many_panels_is_refused_before_running(tmp_path, capsys):
     assert "49 panels" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_missing_dask_names_the_extra(tmp_path):
     r = pendctl_without(("distributed", "dask"), *small_sweep(tmp_path, "--scheduler", "tcp://127.0.0.1:8786"))
     assert r.returncode == 2
@@ -322,6 +330,7 @@ def test_missing_dask_names_the_extra(tmp_path):
                                 "installed: pip install 'pendctl[cluster]'")
 
 
+@pytest.mark.slow
 def test_unreachable_schedulers_fail_in_bounded_time(tmp_path):
     pytest.importorskip("distributed")
     with socket.socket() as closed:  # a port nobody listens on
@@ -351,6 +360,7 @@ def _children(pid: int) -> set[int]:
     return out
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_workers_and_writes_nothing(tmp_path):
     out = tmp_path / "sweep.csv"
     p = subprocess.Popen([sys.executable, "-m", "pendctl", "sweep", "--config", str(CONFIG),
@@ -378,6 +388,7 @@ def test_ctrl_c_stops_the_workers_and_writes_nothing(tmp_path):
         assert not Path(f"/proc/{w}").exists() or "Z" in Path(f"/proc/{w}/stat").read_text().split()[2]
 
 
+@pytest.mark.slow
 def test_an_interrupt_with_chunks_still_queued_leaves_no_thread_traceback(monkeypatch):
     """CI once printed "Exception in thread" above the one line: the pool's manager thread
     saw a worker die before the shutdown woke it, and marked an already-cancelled future
@@ -430,6 +441,7 @@ def test_ctrl_c_while_the_commands_load_is_exit_130_without_a_traceback(monkeypa
     assert capsys.readouterr().err == ""
 
 
+@pytest.mark.slow
 def test_progress_bar_only_on_a_terminal(tmp_path):
     master, slave = pty.openpty()
     p = subprocess.Popen([sys.executable, "-m", "pendctl", *small_sweep(tmp_path, "--workers", "1")],
@@ -493,6 +505,7 @@ def _batch_against_one_path(sets: list[str], varies: list[str], samples: int | N
     return seen
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_on_random_mismatched_rigs():
     seen = _batch_against_one_path(
         ["rig.friction.static=12"],
@@ -502,12 +515,14 @@ def test_batch_is_the_one_path_on_random_mismatched_rigs():
     assert seen["angle"] + seen["stroke"] >= 5, seen
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_spool_lag_and_whole_period_delays():
     seen = _batch_against_one_path([], ["rig.delay_s=0:0.02:5", "rig.spool_cutoff_hz=8:100:3",
                                         "rig.K=x0.8:1.2:2"])  # 5 ms steps: exactly 0-4 periods
     assert seen["held"] + seen["fell"] == 30
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_the_other_estimator_and_wrong_sensors():
     seen = _batch_against_one_path(
         ["controller.rate_hz=1000", "estimator.kind=filtered_derivative", "estimator.lowpass_hz=40",
@@ -516,6 +531,7 @@ def test_batch_is_the_one_path_with_the_other_estimator_and_wrong_sensors():
     assert seen["held"] + seen["fell"] == 8
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_with_the_feedback_bounded():
     varies = ["rig.K=x0.6:1.4:3", "rig.delay_s=0:0.04:3", "rig.friction.coulomb=0:10:3"]
     seen = _batch_against_one_path(["controller.output_limit=1.5", "rig.friction.static=15"], varies,
@@ -523,6 +539,7 @@ def test_batch_is_the_one_path_with_the_feedback_bounded():
     assert seen["held"] >= 3 and seen["fell"] >= 3, seen  # the bound binds: some cases lose it
 
 
+@pytest.mark.slow
 def test_batch_is_the_one_path_through_pressure_and_rail_trips():
     seen = _batch_against_one_path([], ["rig.chamber_mean_pressure=0:8.2e5:5",
                                         "rig.sensors.angle.offset=0:4.97:3"], flicks=((0.7, 0.6),))
@@ -531,6 +548,7 @@ def test_batch_is_the_one_path_through_pressure_and_rail_trips():
     assert seen["pressure"] >= 2 and seen["sensor_rail"] >= 1 and seen["never_armed"] >= 3, seen
 
 
+@pytest.mark.slow
 def test_the_pneumatic_drive_runs_on_the_one_path_and_says_so(tmp_path):
     r = pendctl("sweep", "--config", str(CONFIG), "--set", "rig.drive=pneumatic", "--vary",
                 "rig.delay_s=0:0.01:2", "--duration", "1", "--out", str(tmp_path / "s.csv"), "--json")
@@ -541,6 +559,7 @@ def test_the_pneumatic_drive_runs_on_the_one_path_and_says_so(tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["coulomb", "dither", "knocker"])
+@pytest.mark.slow
 def test_a_friction_compensator_runs_on_the_one_path_and_says_so(tmp_path, kind):
     r = pendctl("sweep", "--config", str(CONFIG), "--set", f"controller.friction_compensation.kind={kind}",
                 "--vary", "rig.delay_s=0:0.01:2", "--duration", "1", "--out", str(tmp_path / "s.csv"),
@@ -621,6 +640,7 @@ def test_a_run_calm_only_in_its_last_second_is_measured_as_never_calm():
     assert f["valve_hf_share"] > 0.99
 
 
+@pytest.mark.slow
 def test_batch_tasks_are_sized_by_the_memory_their_histories_take():
     from pendctl.study.batch import MIN_GROUP
     from pendctl.study.executors import MAX_BATCH, MAX_BATCH_BYTES, batch_cap, chunked
