@@ -33,6 +33,7 @@ def _id(corner) -> str:
     return f"{drive}-{row}-seed{seed}-{dw:+g}".replace(" ", "_")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("corner", WORST, ids=[_id(c) for c in WORST])
 def test_the_worst_corner_of_each_row_holds(corner):
     drive, _, sets, seed, dw = corner
@@ -45,6 +46,7 @@ def test_the_worst_corner_of_each_row_holds(corner):
 CALM = [c for c in WORST if c[1] in CALM_BY]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("corner", [
     pytest.param(c, marks=pytest.mark.xfail(strict=True, reason="a residual cycle: docs/robust-default.md"))
     if (c[0], c[1]) in UNMET else c for c in CALM], ids=[_id(c) for c in CALM])
