@@ -100,14 +100,12 @@ def test_goal_row(kind, fc, drive, dw):
 
 
 # The shipped controller (issue 18: kind stick and the chatter governor) on the rows the kinds
-# meet: 0 N. On the pneumatic drive after a -0.5 rad/s flick (seed 1) the governor costs the goal:
-# residual 0.215 deg against stick alone's 0.094 (plain LQR: 0.072); a regression of issue 18's
-# default, kept here as a strict xfail until the governor and stick are reconciled
+# meet: 0 N. (On the pneumatic drive after a -0.5 rad/s flick, seed 1, the first governor, which
+# contracted on any content above 4 Hz, left a 0.215 deg residual against stick alone's 0.094; the
+# governor that contracts only on 4 reversals in 0.3 s does not act there, and the row is met.)
 @pytest.mark.slow
 @pytest.mark.parametrize("drive,dw", [
-    ("first_order", 0.5), ("first_order", -0.5), ("pneumatic", 0.5),
-    pytest.param("pneumatic", -0.5, marks=pytest.mark.xfail(strict=True, reason=(
-        "issue 18's governor with stick: residual 0.215 deg > 0.2 (governor off: 0.094 deg)"))),
+    ("first_order", 0.5), ("first_order", -0.5), ("pneumatic", 0.5), ("pneumatic", -0.5),
 ])
 def test_shipped_goal_row(drive, dw):
     o = _goal(0.0, dw, drive, "shipped")
