@@ -60,3 +60,22 @@ def test_the_shipped_config_sets_nothing_the_corners_rely_on():
     """The corners vary rig: only; the controller is the file's (no --set on controller:)."""
     for _, _, sets, _, _ in WORST:
         assert all(s.startswith("rig.") for s in sets)
+
+
+# the ends of the pneumatic model's plausible calibrations (docs/pneumatic-model.md): each
+# assumption moved, flow_scale and the dead volumes recalibrated to the paper's tau and K
+CALIBRATIONS = {
+    "isothermal-work": ("rig.pneumatic.polytropic_work=1.0", "rig.pneumatic.flow_scale=0.629",
+                        "rig.pneumatic.dead_volume_a=36.9e-6", "rig.pneumatic.dead_volume_b=36.9e-6"),
+    "adiabatic-work": ("rig.pneumatic.polytropic_work=1.4", "rig.pneumatic.flow_scale=0.838",
+                       "rig.pneumatic.dead_volume_a=64.1e-6", "rig.pneumatic.dead_volume_b=64.1e-6"),
+    "leak-5-l-min": ("rig.pneumatic.null_leakage=8.33e-5", "rig.pneumatic.flow_scale=0.647",
+                     "rig.pneumatic.dead_volume_a=41.0e-6", "rig.pneumatic.dead_volume_b=41.0e-6"),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(CALIBRATIONS))
+def test_the_delayed_pneumatic_rig_holds_across_the_model_s_plausible_calibrations(name):
+    r = run_one((str(CONFIG), ["rig.drive=pneumatic", "rig.delay_s=0.015", *CALIBRATIONS[name]], 1.0, 1))
+    assert r["trip"] is None and not r["fell"], r
