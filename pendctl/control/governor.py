@@ -1,4 +1,4 @@
-"""The chatter governor: a bound on the feedback that contracts while the valve command oscillates.
+"""The chatter governor: a bound on the feedback that contracts while the feedback's command oscillates.
 
 Why it exists. The shipped loop is designed on the paper's first-order drive (1), whose gain K
 is the valve's slope at its null. It tolerates a drive gain g times the design's for an I/O
@@ -20,7 +20,7 @@ and has swung from past -threshold to past +threshold, or back, ``min_reversals`
 contracting on it cost the loop its largest flicks), down to ``floor``, and widens again at
 ``recover_rate`` once the command is quiet. While it has never
 contracted, or has widened back past its ceiling, it is infinite: the loop's output is then
-exactly the ungoverned one's (tests/test_robust_default.py).
+exactly the ungoverned one's (tests/test_governor.py).
 
 It is a part of the controller, not of the safety envelope: the supervisor's valve_chatter
 trip stays the backstop for an oscillation the governor cannot stop.
